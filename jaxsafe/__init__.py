@@ -1,0 +1,26 @@
+"""jaxsafe: safe sampling from flow-matching robot policies, in JAX.
+
+The public API; see README.md for a tour and DESIGN notes in the module docstrings.
+"""
+
+from jaxsafe.barriers import SafetyConfig, barrier_values, cbf_residuals
+from jaxsafe.dynamics import MeanStdNormalizer, QuantileNormalizer, SingleIntegrator
+from jaxsafe.geometry import (
+    Spheres,
+    approx_ellipsoid_sphere_distance,
+    ellipsoid_sphere_distance,
+)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "SafetyConfig",
+    "Spheres",
+    "SingleIntegrator",
+    "QuantileNormalizer",
+    "MeanStdNormalizer",
+    "barrier_values",
+    "cbf_residuals",
+    "approx_ellipsoid_sphere_distance",
+    "ellipsoid_sphere_distance",
+]

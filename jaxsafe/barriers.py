@@ -1,0 +1,137 @@
+"""Barrier values along a predicted trajectory and the discrete-time CBF constraints.
+
+Notation (single sample; batch with `jax.vmap`):
+  H              chunk length (actions), so a trajectory has H + 1 points, j = 0..H
+  K              number of obstacles
+  positions      (H+1, 3) predicted end-effector centres, metres (p_0 is the current one)
+  B              (H+1, K) barrier values  B_jk = d(p_j, O_k) - d_safe  (paper eq. 10), metres
+  residuals      (H, K)   B_j - (1 - gamma) B_{j-1}, j = 1..H (paper eq. 11); >= 0 is safe
+
+The constraint  B_j >= (1 - gamma) B_{j-1}  is the discrete-time exponential CBF
+condition; with B_0 >= 0 it implies B_j >= (1 - gamma)^j B_0 >= 0 for every j.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any, Literal
+
+import jax
+import jax.numpy as jnp
+
+from jaxsafe import _checks, geometry
+
+__all__ = ["SafetyConfig", "barrier_values", "cbf_residuals", "Mode"]
+
+Mode = Literal["trajectory", "single_step"]
+_MODES = ("trajectory", "single_step")
+_DISTANCES = ("approximate", "exact")
+
+
+@dataclasses.dataclass(frozen=True)
+class SafetyConfig:
+    """Parameters of the safety constraints (the paper's Table 1 by default).
+
+    Attributes:
+      semi_axes: (3,) semi-axes of the end-effector ellipsoid, metres, > 0.
+      d_safe: () safety margin, metres, >= 0. Differentiable.
+      gamma: () CBF decay rate in (0, 1]. Differentiable. gamma = 1 asks B_j >= 0 for
+        every j; smaller values let the trajectory approach the boundary gradually.
+      distance: "approximate" (paper eqs. 4-6, cheap) or "exact" (Newton closest point).
+        Static: changing it recompiles.
+
+    A frozen pytree: semi_axes, d_safe and gamma are array leaves, so new values never
+    recompile and `jax.grad` works with respect to them. Concrete values are validated
+    eagerly; traced values pass.
+    """
+
+    semi_axes: jax.Array = (0.06, 0.12, 0.11)
+    d_safe: jax.Array = 0.01
+    gamma: jax.Array = 0.9
+    distance: str = "approximate"
+
+    def __post_init__(self):
+        for name in ("semi_axes", "d_safe", "gamma"):
+            object.__setattr__(self, name, _checks.as_float_array(getattr(self, name)))
+        if self.distance not in _DISTANCES:
+            raise ValueError(
+                f"SafetyConfig.distance must be one of {_DISTANCES}; got {self.distance!r}"
+            )
+        if _checks.is_concrete(self.semi_axes):
+            _checks.check_shape("SafetyConfig.semi_axes", self.semi_axes, (3,))
+            _checks.check_range(
+                "SafetyConfig.semi_axes", self.semi_axes, low=0.0, low_inclusive=False
+            )
+        if _checks.is_concrete(self.d_safe):
+            _checks.check_shape("SafetyConfig.d_safe", self.d_safe, ())
+            _checks.check_range("SafetyConfig.d_safe", self.d_safe, low=0.0)
+        if _checks.is_concrete(self.gamma):
+            _checks.check_shape("SafetyConfig.gamma", self.gamma, ())
+            _checks.check_range(
+                "SafetyConfig.gamma", self.gamma, low=0.0, high=1.0, low_inclusive=False
+            )
+
+
+jax.tree_util.register_dataclass(
+    SafetyConfig, data_fields=["semi_axes", "d_safe", "gamma"], meta_fields=["distance"]
+)
+
+
+def _distance_fn(config: SafetyConfig) -> Callable[..., jax.Array]:
+    if config.distance == "exact":
+        return geometry.ellipsoid_sphere_distance
+    return geometry.approx_ellipsoid_sphere_distance
+
+
+def barrier_values(
+    positions: jax.Array, obstacles: geometry.Spheres, config: SafetyConfig
+) -> jax.Array:
+    """Barrier values B_jk = d(p_j, O_k) - d_safe (paper eq. 10).
+
+    Args:
+      positions: (H+1, 3) end-effector centres, metres.
+      obstacles: K spheres.
+      config: semi-axes, d_safe and the distance model.
+    Returns:
+      (H+1, K) barrier values, metres; >= 0 means at least d_safe clearance.
+    """
+    dist = _distance_fn(config)
+    per_obstacle = jax.vmap(dist, in_axes=(None, None, 0, 0))  # over K
+    per_point = jax.vmap(per_obstacle, in_axes=(0, None, None, None))  # over H+1
+    return per_point(positions, config.semi_axes, obstacles.centers, obstacles.radii) - config.d_safe
+
+
+def residuals_from_barriers(barriers: jax.Array, gamma: jax.Array, mode: Mode) -> jax.Array:
+    """B_j - (1 - gamma) B_{j-1} from (H+1, K) barrier values: (H, K), or (1, K) single-step."""
+    if mode not in _MODES:
+        raise ValueError(f"mode must be one of {_MODES}; got {mode!r}")
+    res = barriers[1:] - (1.0 - gamma) * barriers[:-1]
+    return res[:1] if mode == "single_step" else res
+
+
+def cbf_residuals(
+    actions: jax.Array,
+    p0: Any,
+    obstacles: geometry.Spheres,
+    config: SafetyConfig,
+    predictor: Callable[[jax.Array, Any], jax.Array],
+    mode: Mode = "trajectory",
+) -> jax.Array:
+    """Residuals of the discrete-time CBF chain (paper eq. 11's constraints).
+
+    Args:
+      actions: (H, d) action chunk in the predictor's input units.
+      p0: the predictor's state; (3,) end-effector position for `SingleIntegrator`.
+      obstacles: K spheres.
+      config: the safety parameters.
+      predictor: `(actions, p0) -> (H+1, 3)` positions, metres.
+      mode: "trajectory" for every transition j = 1..H, "single_step" for j = 1 only.
+    Returns:
+      (H, K) for "trajectory", (1, K) for "single_step": B_j - (1 - gamma) B_{j-1},
+      metres; >= 0 means the constraint holds.
+    """
+    if mode not in _MODES:
+        raise ValueError(f"mode must be one of {_MODES}; got {mode!r}")
+    positions = predictor(actions, p0)
+    return residuals_from_barriers(barrier_values(positions, obstacles, config), config.gamma, mode)

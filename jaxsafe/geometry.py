@@ -1,0 +1,176 @@
+"""Signed distances between the guarded end effector and obstacles.
+
+Notation (single sample; batch with `jax.vmap`):
+  p       (3,)   end-effector centre, metres, world frame
+  r       (3,)   semi-axes of the axis-aligned end-effector ellipsoid, metres
+  c       (3,)   sphere obstacle centre, metres;  rho: () its radius, metres
+  K              number of obstacles; `Spheres.centers` (K, 3), `Spheres.radii` (K,)
+
+Positive distances mean separation, negative mean penetration.
+
+Two ellipsoid-to-sphere distances live here:
+  * `approx_ellipsoid_sphere_distance`, the paper's eqs. 4-6. With q = (c - p) / r, the
+    paper's  d = ||c - p_surf|| sign(||q|| - 1) - rho  simplifies exactly to
+    d = ||c - p|| - ||c - p|| / ||q|| - rho: the gap along the ray from p towards c between
+    the ellipsoid surface and c. That closed form is smooth everywhere but at c = p.
+  * `ellipsoid_sphere_distance`, the exact one: the signed distance from c to the
+    ellipsoid surface (closest point by safeguarded Newton on the standard 1-D root,
+    Eberly's parametrisation), minus rho.
+Outside the ellipsoid the approximation measures to a surface point that is generally not
+the closest one, so it can only over-state clearance (approx >= exact); along the
+principal axes the two agree.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from jaxsafe import _checks
+
+__all__ = [
+    "Spheres",
+    "approx_ellipsoid_sphere_distance",
+    "ellipsoid_sphere_distance",
+    "point_ellipsoid_signed_distance",
+]
+
+# Newton iterations for the exact closest point. The safeguarded iteration halves the
+# bracket at worst, so 64 steps resolve the root to float64 resolution from any start.
+_NEWTON_STEPS = 64
+
+
+@dataclasses.dataclass(frozen=True)
+class Spheres:
+    """K sphere obstacles.
+
+    Attributes:
+      centers: (K, 3) centres in metres.
+      radii: (K,) radii in metres, > 0.
+
+    A pytree (both fields are array leaves), so obstacles can be traced, vmapped and
+    differentiated. K = 0 is allowed: nothing to avoid.
+    """
+
+    centers: jax.Array
+    radii: jax.Array
+
+    def __post_init__(self):
+        object.__setattr__(self, "centers", _checks.as_float_array(self.centers))
+        object.__setattr__(self, "radii", _checks.as_float_array(self.radii))
+        if _checks.is_concrete(self.centers) and _checks.is_concrete(self.radii):
+            centers = _checks.check_shape("Spheres.centers", self.centers, (None, 3))
+            _checks.check_finite("Spheres.centers", centers)
+            _checks.check_shape("Spheres.radii", self.radii, (centers.shape[0],))
+            _checks.check_range("Spheres.radii", self.radii, low=0.0, low_inclusive=False)
+
+    @property
+    def num(self) -> int:
+        """Number of obstacles K."""
+        return self.radii.shape[-1]
+
+
+jax.tree_util.register_dataclass(Spheres, data_fields=["centers", "radii"], meta_fields=[])
+
+
+def _safe_norm(x: jax.Array) -> jax.Array:
+    """||x|| with a finite (zero) gradient at x = 0."""
+    sq = jnp.sum(x * x, axis=-1)
+    nonzero = sq > 0
+    return jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, sq, 1.0)), 0.0)
+
+
+def approx_ellipsoid_sphere_distance(
+    p: jax.Array, semi_axes: jax.Array, center: jax.Array, radius: jax.Array
+) -> jax.Array:
+    """The paper's approximate signed distance (eqs. 4-6), metres.
+
+    Args:
+      p: (3,) ellipsoid centre. semi_axes: (3,) > 0. center: (3,) sphere centre.
+      radius: () sphere radius.
+    Returns:
+      () signed distance. At c = p (a direction-less point) it returns the exact value
+      -min(r) - rho with a zero gradient, so values and gradients are finite everywhere.
+    """
+    delta = center - p
+    sq = jnp.sum(delta * delta)
+    at_centre = sq <= 0
+    # Replace the degenerate direction by the shortest axis, where the ray extent is min(r).
+    shortest = jax.nn.one_hot(jnp.argmin(semi_axes), 3, dtype=delta.dtype)
+    direction = jnp.where(at_centre, shortest, delta)
+    dist = jnp.sqrt(jnp.where(at_centre, 1.0, sq))
+    # Extent of the ellipsoid along the ray: ||u|| / ||u / r|| for any u on the ray.
+    extent = jnp.linalg.norm(direction) / jnp.linalg.norm(direction / semi_axes)
+    return jnp.where(at_centre, 0.0, dist) - extent - radius
+
+
+def _closest_root(y: jax.Array, r: jax.Array) -> jax.Array:
+    """Root of F(t) = sum((r y / (t + r^2))^2) - 1 on (-min r^2, inf), for y > 0.
+
+    Solved for u = t + min(r)^2, the distance from the pole, so that roots next to the
+    pole (points near a symmetry plane, inside) keep their relative precision in float32.
+    F is strictly decreasing and convex in u > 0. The bracket starts at
+    lo = max_i(r_i y_i - r_i^2) + min(r)^2 (F >= 0 there) and hi = max(r) ||y|| + min(r)^2
+    (F <= 0); a Newton step that leaves the bracket is replaced by bisection. Returns u.
+    """
+    shift = r * r - jnp.min(r) ** 2  # t + r_i^2 = u + shift_i
+    ry = r * y
+
+    def f_and_df(u):
+        w = ry / (u + shift)
+        return jnp.sum(w * w) - 1.0, -2.0 * jnp.sum(w * w / (u + shift))
+
+    lo = jnp.max(ry - shift)
+    hi = jnp.maximum(jnp.max(r) * jnp.linalg.norm(y) + jnp.min(r) ** 2, lo)
+
+    def step(carry, _):
+        u, lo, hi = carry
+        f, df = f_and_df(u)
+        lo = jnp.where(f > 0, u, lo)
+        hi = jnp.where(f <= 0, u, hi)
+        newton = u - f / jnp.where(df < 0, df, -1.0)
+        inside = (newton > lo) & (newton < hi)
+        return (jnp.where(inside, newton, 0.5 * (lo + hi)), lo, hi), None
+
+    (u, _, _), _ = jax.lax.scan(step, (lo, lo, hi), None, length=_NEWTON_STEPS)
+    return u
+
+
+def point_ellipsoid_signed_distance(point: jax.Array, semi_axes: jax.Array) -> jax.Array:
+    """Exact signed distance (metres) from `point` (3,) to the ellipsoid surface.
+
+    The ellipsoid is centred at the origin, axis-aligned, with semi-axes (3,). The closest
+    surface point is x_i = r_i^2 y_i / (t + r_i^2) with t the root of `_closest_root`,
+    and y - x = t y / (t + r^2), so the signed distance is t ||y / (t + r^2)||: smooth
+    through the surface (t = 0). The root is found without gradients and then refined by
+    one differentiable Newton step, which gives exactly the implicit-function derivative.
+    """
+    # Symmetry: solve in the first octant. A component exactly on a symmetry plane is
+    # nudged off it by a relative 1e-6 so the root stays strictly right of the pole.
+    eps = 1e-6 * jnp.min(semi_axes)
+    y = jnp.maximum(jnp.abs(point), eps)
+    r = semi_axes
+    u_star = jax.lax.stop_gradient(
+        _closest_root(jax.lax.stop_gradient(y), jax.lax.stop_gradient(r))
+    )
+    shift = r * r - jnp.min(r) ** 2
+    w = r * y / (u_star + shift)
+    f = jnp.sum(w * w) - 1.0
+    df = -2.0 * jnp.sum(w * w / (u_star + shift))
+    u = u_star - f / df
+    t = u - jnp.min(r) ** 2
+    return t * jnp.linalg.norm(y / (u + shift))
+
+
+def ellipsoid_sphere_distance(
+    p: jax.Array, semi_axes: jax.Array, center: jax.Array, radius: jax.Array
+) -> jax.Array:
+    """Exact signed distance (metres) between an axis-aligned ellipsoid at `p` and a sphere.
+
+    Separated: the gap between the bodies. Overlapping: the sphere centre's signed distance
+    to the ellipsoid surface minus the radius (a penetration measure, negative).
+    Arguments as in `approx_ellipsoid_sphere_distance`.
+    """
+    return point_ellipsoid_signed_distance(center - p, semi_axes) - radius
