@@ -37,7 +37,9 @@ def _describe(value: np.ndarray) -> str:
 def check_shape(name: str, value: Any, shape: Sequence[int | None]) -> np.ndarray:
     """Raises ValueError unless `value` has `shape` (None matches any length)."""
     arr = np.asarray(value)
-    ok = arr.ndim == len(shape) and all(s is None or s == a for s, a in zip(shape, arr.shape))
+    ok = arr.ndim == len(shape) and all(
+        s is None or s == a for s, a in zip(shape, arr.shape, strict=False)
+    )
     if not ok:
         dims = ["N" if s is None else str(s) for s in shape]
         want = "(" + ", ".join(dims) + ("," if len(dims) == 1 else "") + ")"

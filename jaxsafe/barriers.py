@@ -18,7 +18,6 @@ from collections.abc import Callable
 from typing import Any, Literal
 
 import jax
-import jax.numpy as jnp
 
 from jaxsafe import _checks, geometry
 
@@ -99,7 +98,9 @@ def barrier_values(
     dist = _distance_fn(config)
     per_obstacle = jax.vmap(dist, in_axes=(None, None, 0, 0))  # over K
     per_point = jax.vmap(per_obstacle, in_axes=(0, None, None, None))  # over H+1
-    return per_point(positions, config.semi_axes, obstacles.centers, obstacles.radii) - config.d_safe
+    return (
+        per_point(positions, config.semi_axes, obstacles.centers, obstacles.radii) - config.d_safe
+    )
 
 
 def residuals_from_barriers(barriers: jax.Array, gamma: jax.Array, mode: Mode) -> jax.Array:

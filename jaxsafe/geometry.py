@@ -75,13 +75,6 @@ class Spheres:
 jax.tree_util.register_dataclass(Spheres, data_fields=["centers", "radii"], meta_fields=[])
 
 
-def _safe_norm(x: jax.Array) -> jax.Array:
-    """||x|| with a finite (zero) gradient at x = 0."""
-    sq = jnp.sum(x * x, axis=-1)
-    nonzero = sq > 0
-    return jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, sq, 1.0)), 0.0)
-
-
 def approx_ellipsoid_sphere_distance(
     p: jax.Array, semi_axes: jax.Array, center: jax.Array, radius: jax.Array
 ) -> jax.Array:

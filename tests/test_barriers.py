@@ -48,7 +48,9 @@ def test_shapes_many_obstacles():
     obstacles = jaxsafe.Spheres(rng.uniform(-1, 1, (4, 3)), rng.uniform(0.02, 0.08, 4))
     actions = jnp.asarray(rng.normal(size=(10, 7)), jnp.float32)
     config = jaxsafe.SafetyConfig()
-    res = jaxsafe.cbf_residuals(actions, jnp.zeros(3), obstacles, config, jaxsafe.SingleIntegrator())
+    res = jaxsafe.cbf_residuals(
+        actions, jnp.zeros(3), obstacles, config, jaxsafe.SingleIntegrator()
+    )
     assert res.shape == (10, 4) and res.dtype == jnp.float32
     none = jaxsafe.Spheres(np.zeros((0, 3)), np.zeros(0))
     res0 = jaxsafe.cbf_residuals(actions, jnp.zeros(3), none, config, jaxsafe.SingleIntegrator())

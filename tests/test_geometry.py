@@ -83,14 +83,22 @@ def _brute_force_distance(point, semi_axes):
 
     def surface(t, f):
         return np.stack(
-            [semi_axes[0] * np.sin(t) * np.cos(f), semi_axes[1] * np.sin(t) * np.sin(f),
-             semi_axes[2] * np.cos(t)], axis=-1)
+            [
+                semi_axes[0] * np.sin(t) * np.cos(f),
+                semi_axes[1] * np.sin(t) * np.sin(f),
+                semi_axes[2] * np.cos(t),
+            ],
+            axis=-1,
+        )
 
     dist = np.linalg.norm(surface(theta, phi) - point, axis=-1)
     i = np.unravel_index(np.argmin(dist), dist.shape)
     res = optimize.minimize(
-        lambda x: np.linalg.norm(surface(x[0], x[1]) - point), [theta[i], phi[i]],
-        method="Nelder-Mead", options={"xatol": 1e-10, "fatol": 1e-12})
+        lambda x: np.linalg.norm(surface(x[0], x[1]) - point),
+        [theta[i], phi[i]],
+        method="Nelder-Mead",
+        options={"xatol": 1e-10, "fatol": 1e-12},
+    )
     inside = np.sum((point / semi_axes) ** 2) < 1
     return -res.fun if inside else res.fun
 
@@ -122,8 +130,10 @@ SPECIAL_POINTS = {
 @pytest.mark.parametrize("name", SPECIAL_POINTS)
 @pytest.mark.parametrize("fn_name", ["approx", "exact"])
 def test_check_grads(x64, name, fn_name):
-    fn = {"approx": geometry.approx_ellipsoid_sphere_distance,
-          "exact": geometry.ellipsoid_sphere_distance}[fn_name]
+    fn = {
+        "approx": geometry.approx_ellipsoid_sphere_distance,
+        "exact": geometry.ellipsoid_sphere_distance,
+    }[fn_name]
     p = jnp.array([0.01, -0.02, 0.005])
     center = p + jnp.asarray(SPECIAL_POINTS[name])
     if name == "on_axis":
@@ -132,15 +142,19 @@ def test_check_grads(x64, name, fn_name):
     check_grads(fn, args, order=1, modes=("fwd", "rev"), eps=1e-6)
 
 
-@pytest.mark.parametrize("fn", [geometry.approx_ellipsoid_sphere_distance,
-                                geometry.ellipsoid_sphere_distance])
+@pytest.mark.parametrize(
+    "fn", [geometry.approx_ellipsoid_sphere_distance, geometry.ellipsoid_sphere_distance]
+)
 @pytest.mark.parametrize("where", ["centre", "surface", "axis_plane"])
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 def test_finite_values_and_gradients_at_singular_points(fn, where, dtype):
     with jax.enable_x64(dtype == jnp.float64):
         r = jnp.asarray(R, dtype)
-        offsets = {"centre": [0.0, 0.0, 0.0], "surface": [0.06, 0.0, 0.0],
-                   "axis_plane": [0.0, 0.05, 0.0]}
+        offsets = {
+            "centre": [0.0, 0.0, 0.0],
+            "surface": [0.06, 0.0, 0.0],
+            "axis_plane": [0.0, 0.05, 0.0],
+        }
         p = jnp.zeros(3, dtype)
         c = jnp.asarray(offsets[where], dtype)
         value = fn(p, r, c, jnp.asarray(0.02, dtype))
