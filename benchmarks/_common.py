@@ -45,9 +45,10 @@ def write_results(name: str, payload: dict, table_md: str, out_dir: Path | None 
     payload = {"machine": machine_info(), **payload}
     (out / f"{name}.json").write_text(json.dumps(payload, indent=2, default=float) + "\n")
     m = payload["machine"]
+    devices = ", ".join(sorted(set(m["devices"])))
     footer = (
         f"\n\nMeasured {m['date']} on {m['processor']} ({m['cpu_count']} cores), "
-        f"jax {m['versions']['jax']} ({m['jax_backend']}: {', '.join(sorted(set(m['devices'])))}).\n"
+        f"jax {m['versions']['jax']} ({m['jax_backend']}: {devices}).\n"
     )
     (out / f"{name}.md").write_text(table_md.rstrip() + footer)
     return out / f"{name}.json"
