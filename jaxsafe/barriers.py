@@ -19,7 +19,7 @@ from typing import Any, Literal
 
 import jax
 
-from jaxsafe import _checks, geometry
+from jaxsafe import _checks, _pytree, geometry
 
 __all__ = ["SafetyConfig", "barrier_values", "cbf_residuals", "Mode"]
 
@@ -72,9 +72,7 @@ class SafetyConfig:
             )
 
 
-jax.tree_util.register_dataclass(
-    SafetyConfig, data_fields=["semi_axes", "d_safe", "gamma"], meta_fields=["distance"]
-)
+_pytree.register(SafetyConfig, ["semi_axes", "d_safe", "gamma"], ["distance"])
 
 
 def _distance_fn(config: SafetyConfig) -> Callable[..., jax.Array]:

@@ -28,7 +28,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from jaxsafe import _checks
+from jaxsafe import _checks, _pytree
 
 __all__ = [
     "Spheres",
@@ -72,7 +72,7 @@ class Spheres:
         return self.radii.shape[-1]
 
 
-jax.tree_util.register_dataclass(Spheres, data_fields=["centers", "radii"], meta_fields=[])
+_pytree.register(Spheres, ["centers", "radii"])
 
 
 def approx_ellipsoid_sphere_distance(

@@ -197,3 +197,20 @@ def test_spheres_accept_traced_values():
         return jnp.sum(jaxsafe.Spheres(jnp.zeros((2, 3)), radii).radii ** 2)
 
     np.testing.assert_allclose(jax.grad(total)(jnp.array([1.0, 2.0])), [2.0, 4.0])
+
+
+def test_pytree_rebuilds_skip_validation():
+    """Cotangents and tree maps are not user input: a zero or negative radius is fine there."""
+    obs = jaxsafe.Spheres([[0.3, 0.0, 0.0], [5.0, 0.0, 0.0]], [0.05, 0.02])
+    zeros = jax.tree.map(jnp.zeros_like, obs)
+    assert float(jnp.sum(zeros.radii)) == 0.0
+
+    def clearance(obstacles):
+        d = jax.vmap(geometry.approx_ellipsoid_sphere_distance, in_axes=(None, None, 0, 0))(
+            jnp.zeros(3), jnp.asarray(R), obstacles.centers, obstacles.radii
+        )
+        return jnp.min(d)  # only the nearer sphere gets a gradient
+
+    grads = jax.grad(clearance)(obs)
+    assert isinstance(grads, jaxsafe.Spheres)
+    np.testing.assert_allclose(grads.radii, [-1.0, 0.0], atol=1e-6)

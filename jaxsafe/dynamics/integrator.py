@@ -13,7 +13,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from jaxsafe import _checks
+from jaxsafe import _checks, _pytree
 from jaxsafe.dynamics.normalize import IdentityNormalizer
 
 __all__ = ["SingleIntegrator"]
@@ -59,6 +59,4 @@ class SingleIntegrator:
         return p0[None, :] + jnp.cumsum(jnp.concatenate([zero, steps], axis=0), axis=0)
 
 
-jax.tree_util.register_dataclass(
-    SingleIntegrator, data_fields=["dt", "scale", "normalizer"], meta_fields=[]
-)
+_pytree.register(SingleIntegrator, ["dt", "scale", "normalizer"])

@@ -13,7 +13,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from jaxsafe import _checks
+from jaxsafe import _checks, _pytree
 
 __all__ = ["QuantileNormalizer", "MeanStdNormalizer", "IdentityNormalizer"]
 
@@ -112,4 +112,4 @@ for _cls, _fields in (
     (MeanStdNormalizer, ["mean", "std"]),
     (IdentityNormalizer, []),
 ):
-    jax.tree_util.register_dataclass(_cls, data_fields=_fields, meta_fields=[])
+    _pytree.register(_cls, _fields)
