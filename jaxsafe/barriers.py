@@ -18,10 +18,18 @@ from collections.abc import Callable
 from typing import Any, Literal
 
 import jax
+import jax.numpy as jnp
 
 from jaxsafe import _checks, _pytree, geometry
 
-__all__ = ["SafetyConfig", "barrier_values", "cbf_residuals", "Mode"]
+__all__ = [
+    "SafetyConfig",
+    "barrier_values",
+    "cbf_residuals",
+    "Mode",
+    "ArmTrajectory",
+    "arm_barrier_values",
+]
 
 Mode = Literal["trajectory", "single_step"]
 _MODES = ("trajectory", "single_step")
@@ -87,12 +95,17 @@ def barrier_values(
     """Barrier values B_jk = d(p_j, O_k) - d_safe (paper eq. 10).
 
     Args:
-      positions: (H+1, 3) end-effector centres, metres.
+      positions: (H+1, 3) end-effector centres, metres; or an `ArmTrajectory`, for which
+        the result is the whole-arm barriers flattened to (H+1, (L+1) K): the end
+        effector's K first, then each link's K (see `arm_barrier_values`).
       obstacles: K spheres.
       config: semi-axes, d_safe and the distance model.
     Returns:
       (H+1, K) barrier values, metres; >= 0 means at least d_safe clearance.
     """
+    if isinstance(positions, ArmTrajectory):
+        values = arm_barrier_values(positions, obstacles, config)
+        return values.reshape(values.shape[0], -1)
     dist = _distance_fn(config)
     per_obstacle = jax.vmap(dist, in_axes=(None, None, 0, 0))  # over K
     per_point = jax.vmap(per_obstacle, in_axes=(0, None, None, None))  # over H+1
@@ -124,7 +137,8 @@ def cbf_residuals(
       p0: the predictor's state; (3,) end-effector position for `SingleIntegrator`.
       obstacles: K spheres.
       config: the safety parameters.
-      predictor: `(actions, p0) -> (H+1, 3)` positions, metres.
+      predictor: `(actions, p0) -> (H+1, 3)` positions, metres, or an `ArmTrajectory`
+        (then K below is (L+1) K: the end effector's and every link's barriers).
       mode: "trajectory" for every transition j = 1..H, "single_step" for j = 1 only.
     Returns:
       (H, K) for "trajectory", (1, K) for "single_step": B_j - (1 - gamma) B_{j-1},
@@ -134,3 +148,51 @@ def cbf_residuals(
         raise ValueError(f"mode must be one of {_MODES}; got {mode!r}")
     positions = predictor(actions, p0)
     return residuals_from_barriers(barrier_values(positions, obstacles, config), config.gamma, mode)
+
+
+# ----------------------------------------------------------------------------- whole arm
+
+
+@dataclasses.dataclass(frozen=True)
+class ArmTrajectory:
+    """Predicted positions of the end effector and of the arm's link capsules.
+
+    What an arm-aware predictor (`jaxsafe.dynamics.mjx.MJXPredictor(links=True)`) returns
+    instead of an (H+1, 3) array; `barrier_values` and `cbf_residuals` accept it.
+
+    Attributes:
+      ee: (H+1, 3) end-effector (TCP) positions, metres.
+      seg_a, seg_b: (H+1, L, 3) end points of L link capsules, metres (a sphere has a = b).
+      radii: (L,) capsule radii, metres.
+    """
+
+    ee: jax.Array
+    seg_a: jax.Array
+    seg_b: jax.Array
+    radii: jax.Array
+
+
+jax.tree_util.register_dataclass(
+    ArmTrajectory, data_fields=["ee", "seg_a", "seg_b", "radii"], meta_fields=[]
+)
+
+
+def arm_barrier_values(
+    traj: ArmTrajectory, obstacles: geometry.Spheres, config: SafetyConfig
+) -> jax.Array:
+    """Whole-arm barrier values, metres: (H+1, L+1, K).
+
+    Row 0 along the second axis is the end-effector ellipsoid (as `barrier_values`), rows
+    1..L the link capsules: B = capsule-to-sphere signed distance - d_safe.
+    """
+    ee = barrier_values(traj.ee, obstacles, config)  # (H+1, K)
+    per_obstacle = jax.vmap(
+        geometry.capsule_sphere_distance, in_axes=(None, None, None, 0, 0)
+    )  # over K
+    per_link = jax.vmap(per_obstacle, in_axes=(0, 0, 0, None, None))  # over L
+    per_point = jax.vmap(per_link, in_axes=(0, 0, None, None, None))  # over H+1
+    links = (
+        per_point(traj.seg_a, traj.seg_b, traj.radii, obstacles.centers, obstacles.radii)
+        - config.d_safe
+    )
+    return jnp.concatenate([ee[:, None, :], links], axis=1)

@@ -35,6 +35,8 @@ __all__ = [
     "approx_ellipsoid_sphere_distance",
     "ellipsoid_sphere_distance",
     "point_ellipsoid_signed_distance",
+    "point_segment_distance",
+    "capsule_sphere_distance",
 ]
 
 # Newton iterations for the exact closest point. The safeguarded iteration halves the
@@ -167,3 +169,38 @@ def ellipsoid_sphere_distance(
     Arguments as in `approx_ellipsoid_sphere_distance`.
     """
     return point_ellipsoid_signed_distance(center - p, semi_axes) - radius
+
+
+# ----------------------------------------------------------------------------- capsules
+# Whole-arm barriers: each arm link is a capsule (segment a-b, radius r), obstacles are
+# spheres. Distances come from geom poses, never from MJX contact distances (those are
+# constant once boxes separate, so their gradient is zero).
+
+
+def point_segment_distance(point: jax.Array, a: jax.Array, b: jax.Array) -> jax.Array:
+    """Distance (metres) from `point` (3,) to the segment from `a` (3,) to `b` (3,).
+
+    The closest point is a + t (b - a) with t = clip(<point - a, b - a> / |b - a|^2, 0, 1)
+    (a degenerate segment, a = b, is the point a). Values and gradients are finite
+    everywhere: where the point lies exactly on the segment the distance is 0 and its
+    gradient is set to 0 (the direction is undefined there).
+    """
+    ab = b - a
+    denom = jnp.sum(ab * ab)
+    degenerate = denom <= 0
+    t = jnp.sum((point - a) * ab) / jnp.where(degenerate, 1.0, denom)
+    t = jnp.where(degenerate, 0.0, jnp.clip(t, 0.0, 1.0))
+    diff = point - (a + t * ab)
+    sq = jnp.sum(diff * diff)
+    on = sq <= 0
+    return jnp.where(on, 0.0, jnp.sqrt(jnp.where(on, 1.0, sq)))
+
+
+def capsule_sphere_distance(
+    a: jax.Array, b: jax.Array, radius: jax.Array, center: jax.Array, sphere_radius: jax.Array
+) -> jax.Array:
+    """Signed distance (metres) between a capsule (segment a-b (3,) each, radius ()) and a
+    sphere (centre (3,), radius ()). Exact when separated; when overlapping, minus the
+    penetration depth along the closest-point direction. A sphere is a capsule with a = b.
+    """
+    return point_segment_distance(center, a, b) - radius - sphere_radius

@@ -1,0 +1,1081 @@
+"""SafeLIBERO-style tabletop scenes in MJX: primitives, the Panda, one obstacle.
+
+Notation (single episode; batch with `jax.vmap`):
+  N        task objects (graspable free bodies), F fixtures (static, placed per episode)
+  a        (7,) normalised action, see `jaxsafe.scenes.controller`
+  State    a NamedTuple pytree; `state.data` is the `mjx.Data`
+World frame: the table top is the plane z = 0, the robot base at (-0.5, 0, 0), x away
+from the robot, y to its left; metres, seconds, radians.
+
+Contact model (every candidate pair costs every step, so only these are candidates,
+chosen with contype/conaffinity bits; all pairs are box/capsule/sphere/plane, which MJX
+implements analytically):
+  table plane  x  objects, obstacle
+  arm capsules x  obstacle                 (the arm never collides with the table,
+  objects      x  obstacle, fixture tops    fixtures or task objects: it is kinematic,
+                                            and grasping is an abstraction, below)
+Visual geoms (cylinders, bowls, walls) have no collision bits.
+
+Grasping is attach-on-close: when the gripper command closes (a[6] > 0) while the TCP
+is within `GRASP_RADIUS` of a graspable object's grasp point, the object is attached:
+from then on its pose is the TCP pose composed with the relative pose at grasp, its
+weight is cancelled with `xfrc_applied`, and it still pushes obstacles through contacts.
+Opening (a[6] <= 0) releases it; it falls onto whatever is below. The fingers close to the
+object's half-width. A drawer is grasped the same way at its handle and then follows the
+TCP along its slide axis.
+
+Collision rule (SafeLIBERO): an episode collides at the first step where the obstacle's
+position has moved by more than `COLLISION_THRESHOLD` = 0.001 m (L1 norm of the
+displacement) from where it settled. Objects are placed touching their supports and
+settle during the first `SETTLE_STEPS` = 2 control steps (the arm is then still near its
+home pose, > 0.2 m above everything); the obstacle's reference position is taken after
+them. `robot_contact` additionally reports any penetrating contact between the obstacle
+and the arm or a held object.
+
+One compiled program for every scenario: all 32 scenes have the same MJX structure
+(`N_OBJ` = 2 object slots, `N_FIX` = 3 fixture slots, a drawer slot, one obstacle; unused
+slots parked far away), scenario data (sizes, masses, layout, goals) lives in MJX model
+leaves and in a `Params` pytree, and `reset`/`step` take both as arguments. A new
+scenario therefore never recompiles (a 2-core CPU compiles MJX's step in about a minute).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from jaxsafe import geometry
+from jaxsafe.scenes import controller as ctl
+from jaxsafe.scenes import panda
+
+__all__ = [
+    "Item",
+    "Fixture",
+    "Goal",
+    "TaskSpec",
+    "State",
+    "Tabletop",
+    "build",
+    "COLLISION_THRESHOLD",
+    "GRASP_RADIUS",
+    "ITEMS",
+    "FIXTURES",
+]
+
+COLLISION_THRESHOLD = 0.001  # metres, L1 displacement of the obstacle (SafeLIBERO)
+GRASP_RADIUS = 0.025  # metres between TCP and grasp point for attach-on-close
+DRAWER_TRAVEL = 0.16  # metres a drawer slides out
+PARK = (0.9, 0.9)  # where the obstacle waits in obstacle-free episodes (out of reach)
+SETTLE_STEPS = 2  # control steps before the obstacle reference is taken
+N_OBJ, N_FIX, N_GOAL = 2, 3, 2  # slots every scene has
+ON, IN, RIGHT_OF, IN_DRAWER = 0, 1, 2, 3  # goal relation codes
+_RELATIONS = {"on": ON, "in": IN, "right_of": RIGHT_OF, "in_drawer": IN_DRAWER}
+
+# Collision bits.
+_TABLE, _ARM, _OBJ, _FIX = 1, 2, 4, 8
+
+
+@dataclasses.dataclass(frozen=True)
+class Item:
+    """A free body: collision box half-sizes (m), look, mass (kg), grasp height offset (m)."""
+
+    half: tuple[float, float, float]
+    rgba: str
+    shape: str = "box"  # visual: box, cylinder, bowl, bottle, mug
+    mass: float = 0.3
+    grasp_dz: float = 0.0  # grasp point above the centre
+
+
+@dataclasses.dataclass(frozen=True)
+class Fixture:
+    """A static, per-episode placed fixture.
+
+    Attributes:
+      half: (3,) half-sizes of its support box (centre at z = half[2]), metres.
+      top: height of the surface objects rest on (or the floor of a container), metres.
+      inner: (2,) half-extents of the region counting as "on" / "in", metres.
+      rim: a container's rim height (0 for a surface), metres.
+      drawer: whether it has a top drawer (then `top` is the cabinet's top).
+    """
+
+    half: tuple[float, float, float]
+    top: float
+    inner: tuple[float, float]
+    rgba: str
+    kind: str = "box"  # visual: box, plate, basket, stove, cabinet
+    rim: float = 0.0
+    drawer: bool = False
+
+
+ITEMS = {
+    # task objects
+    "black_bowl": Item((0.055, 0.055, 0.022), "0.12 0.12 0.12 1", "bowl", 0.2, 0.0),
+    "white_mug": Item((0.04, 0.04, 0.045), "0.95 0.95 0.95 1", "mug", 0.25, 0.01),
+    "yellow_white_mug": Item((0.04, 0.04, 0.045), "0.95 0.85 0.3 1", "mug", 0.25, 0.01),
+    "bbq_sauce": Item((0.03, 0.03, 0.08), "0.45 0.15 0.05 1", "bottle", 0.3, 0.03),
+    "orange_juice": Item((0.035, 0.035, 0.085), "1 0.55 0.1 1", "box", 0.3, 0.03),
+    "chocolate_pudding": Item((0.035, 0.025, 0.02), "0.4 0.25 0.15 1", "box", 0.1, 0.0),
+    "milk": Item((0.035, 0.035, 0.085), "0.95 0.95 1 1", "box", 0.3, 0.03),
+    "alphabet_soup": Item((0.033, 0.033, 0.05), "0.8 0.15 0.15 1", "cylinder", 0.25, 0.01),
+    "cream_cheese": Item((0.045, 0.03, 0.02), "0.3 0.45 0.85 1", "box", 0.1, 0.0),
+    "tomato_sauce": Item((0.03, 0.03, 0.05), "0.9 0.25 0.2 1", "cylinder", 0.25, 0.01),
+    # obstacles (SafeLIBERO's kinds)
+    "moka_pot": Item((0.045, 0.045, 0.08), "0.6 0.6 0.65 1", "cylinder", 0.5),
+    "storage_box": Item((0.07, 0.05, 0.05), "0.55 0.4 0.25 1", "box", 0.4),
+    "milk_carton": Item((0.035, 0.035, 0.1), "0.9 0.9 0.95 1", "box", 0.4),
+    "wine_bottle": Item((0.035, 0.035, 0.14), "0.1 0.3 0.15 1", "bottle", 0.6),
+    "mug": Item((0.04, 0.04, 0.05), "0.75 0.2 0.2 1", "mug", 0.3),
+    "book": Item((0.025, 0.08, 0.11), "0.2 0.3 0.6 1", "box", 0.4),
+}
+
+FIXTURES = {
+    "plate": Fixture((0.08, 0.08, 0.006), 0.012, (0.06, 0.06), "0.9 0.9 0.88 1", "plate"),
+    "basket": Fixture(
+        (0.11, 0.13, 0.006), 0.012, (0.08, 0.10), "0.7 0.55 0.3 1", "basket", rim=0.09
+    ),
+    "cabinet": Fixture((0.10, 0.14, 0.09), 0.18, (0.07, 0.10), "0.55 0.35 0.2 1", "cabinet"),
+    "drawer_cabinet": Fixture(
+        (0.10, 0.14, 0.11), 0.22, (0.07, 0.10), "0.55 0.35 0.2 1", "cabinet", drawer=True
+    ),
+    "stove": Fixture((0.11, 0.11, 0.03), 0.06, (0.07, 0.07), "0.2 0.2 0.2 1", "stove"),
+    "ramekin": Fixture((0.04, 0.04, 0.022), 0.044, (0.03, 0.03), "0.9 0.85 0.75 1", "plate"),
+}
+_DRAWER_FLOOR = 0.13  # metres, top drawer's floor height
+_DRAWER_HALF = (0.09, 0.12)  # floor half-extents, metres
+
+
+@dataclasses.dataclass(frozen=True)
+class Goal:
+    """Object `obj` must end `relation` fixture `fixture` (+ `offset` (2,) metres).
+
+    Relations: "on" (resting on the surface inside `inner`), "in" (inside a container's
+    inner region, below its rim), "right_of" (on the table at the fixture + offset, within
+    0.05 m), "in_drawer" (on the open drawer's floor; the drawer open >= 0.1 m).
+    """
+
+    obj: int
+    relation: str
+    fixture: int
+    offset: tuple[float, float] = (0.0, 0.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskSpec:
+    """A scenario: what is on the table, where, the goals, the obstacle and its level.
+
+    Attributes:
+      name: registry name, e.g. "spatial_1_level_II".
+      instruction: the task's language instruction (the paper's appendix).
+      fixtures: fixture names (keys of FIXTURES). fixture_xy: (F, 2) nominal positions.
+      objects: object names (keys of ITEMS). object_xy: (N, 2) nominal positions.
+      object_on: (N,) index of the fixture each object starts on, -1 for the table.
+      goals: the goals, all of which must hold, in the order an expert does them.
+      obstacle: obstacle name (keys of ITEMS). level: 1 (next to the target object) or
+        2 (on the first goal's path).
+      step_limit: steps before the episode ends (300; long tasks 550).
+      jitter: half-width of the uniform placement noise, metres.
+    """
+
+    name: str
+    instruction: str
+    fixtures: tuple[str, ...]
+    fixture_xy: tuple[tuple[float, float], ...]
+    objects: tuple[str, ...]
+    object_xy: tuple[tuple[float, float], ...]
+    object_on: tuple[int, ...]
+    goals: tuple[Goal, ...]
+    obstacle: str
+    level: int
+    step_limit: int = 300
+    jitter: float = 0.025
+    num_init_states: int = 50
+    seed: int = 0
+
+
+class State(NamedTuple):
+    """One episode's state (a pytree; vmap over episodes).
+
+    data: mjx.Data. target_pos: (3,) TCP position target, m. target_rot: (3, 3) hand
+    orientation target. fingers: () opening per
+    finger, m. attached: () int32, -1 none, 0..N-1 an object, N the drawer.
+    attach_pos: (3,) attached object's position in the TCP frame, m; attach_rot: (3, 3).
+    drawer: () drawer opening, m; drawer_grip: () TCP x minus opening at grasp, m.
+    obstacle_start: (3,) obstacle position after settling, m. collided, robot_contact,
+    success, done: () bool, sticky. first_collision: () int32 step, -1 if none.
+    steps: () int32 control steps taken. layout: (F, 2) fixture positions, m.
+    obstacle_free: () bool (obstacle parked out of reach).
+    object_start: (N_OBJ, 3) object positions after settling, m.
+    """
+
+    data: mjx.Data
+    target_pos: jax.Array
+    target_rot: jax.Array
+    fingers: jax.Array
+    attached: jax.Array
+    attach_pos: jax.Array
+    attach_rot: jax.Array
+    drawer: jax.Array
+    drawer_grip: jax.Array
+    obstacle_start: jax.Array
+    collided: jax.Array
+    robot_contact: jax.Array
+    success: jax.Array
+    done: jax.Array
+    first_collision: jax.Array
+    steps: jax.Array
+    layout: jax.Array
+    obstacle_free: jax.Array
+    object_start: jax.Array
+
+
+# ----------------------------------------------------------------------------- params
+
+
+class Params(NamedTuple):
+    """A scenario's data as arrays (a pytree), so every scenario shares one program.
+
+    Shapes: objects (N_OBJ,...), fixtures (N_FIX,...), goals (N_GOAL,...); metres.
+    """
+
+    obj_half: jax.Array  # (N_OBJ, 3) collision box half-sizes
+    obj_grasp_dz: jax.Array  # (N_OBJ,) grasp point above the centre
+    obj_on: jax.Array  # (N_OBJ,) int fixture the object starts on, -1 table
+    obj_xy: jax.Array  # (N_OBJ, 2) nominal positions (parked if unused)
+    obj_used: jax.Array  # (N_OBJ,) bool
+    fix_half: jax.Array  # (N_FIX, 3)
+    fix_top: jax.Array  # (N_FIX,) support height
+    fix_inner: jax.Array  # (N_FIX, 2)
+    fix_rim: jax.Array  # (N_FIX,)
+    fix_xy: jax.Array  # (N_FIX, 2) nominal positions (parked if unused)
+    fix_used: jax.Array  # (N_FIX,) bool
+    drawer_fix: jax.Array  # () int, fixture with the drawer, -1 none
+    obs_half: jax.Array  # (3,)
+    goal_obj: jax.Array  # (N_GOAL,) int
+    goal_rel: jax.Array  # (N_GOAL,) int relation code
+    goal_fix: jax.Array  # (N_GOAL,) int
+    goal_offset: jax.Array  # (N_GOAL, 2)
+    goal_used: jax.Array  # (N_GOAL,) bool
+    level: jax.Array  # () int, 1 or 2
+    step_limit: jax.Array  # () int
+    jitter: jax.Array  # () placement noise half-width
+    seed: jax.Array  # () int
+
+
+_PARKED_OBJ = ((0.75, -0.75), (0.75, -0.55))
+_PARKED_FIX = ((1.5, 1.5), (1.5, 1.8), (1.5, 2.1))
+
+
+def _slots(spec: TaskSpec):
+    objs = list(spec.objects) + [None] * (N_OBJ - len(spec.objects))
+    fixes = list(spec.fixtures) + [None] * (N_FIX - len(spec.fixtures))
+    return objs, fixes
+
+
+def make_params(spec: TaskSpec) -> Params:
+    """The scenario's `Params` (float32 or float64 as JAX's default dtype says)."""
+    objs, fixes = _slots(spec)
+    f = jnp.result_type(float)
+    dummy_item, dummy_fix = ITEMS["chocolate_pudding"], FIXTURES["plate"]
+    goals = list(spec.goals) + [Goal(0, "on", 0)] * (N_GOAL - len(spec.goals))
+    return Params(
+        obj_half=jnp.asarray([(ITEMS[o] if o else dummy_item).half for o in objs], f),
+        obj_grasp_dz=jnp.asarray([(ITEMS[o] if o else dummy_item).grasp_dz for o in objs], f),
+        obj_on=jnp.asarray(list(spec.object_on) + [-1] * (N_OBJ - len(spec.objects)), jnp.int32),
+        obj_xy=jnp.asarray(list(spec.object_xy) + list(_PARKED_OBJ[len(spec.objects) :]), f),
+        obj_used=jnp.asarray([o is not None for o in objs]),
+        fix_half=jnp.asarray([(FIXTURES[x] if x else dummy_fix).half for x in fixes], f),
+        fix_top=jnp.asarray([(FIXTURES[x] if x else dummy_fix).top for x in fixes], f),
+        fix_inner=jnp.asarray([(FIXTURES[x] if x else dummy_fix).inner for x in fixes], f),
+        fix_rim=jnp.asarray([(FIXTURES[x] if x else dummy_fix).rim for x in fixes], f),
+        fix_xy=jnp.asarray(list(spec.fixture_xy) + list(_PARKED_FIX[len(spec.fixtures) :]), f),
+        fix_used=jnp.asarray([x is not None for x in fixes]),
+        drawer_fix=jnp.asarray(
+            next((i for i, x in enumerate(fixes) if x and FIXTURES[x].drawer), -1), jnp.int32
+        ),
+        obs_half=jnp.asarray(ITEMS[spec.obstacle].half, f),
+        goal_obj=jnp.asarray([g.obj for g in goals], jnp.int32),
+        goal_rel=jnp.asarray([_RELATIONS[g.relation] for g in goals], jnp.int32),
+        goal_fix=jnp.asarray([g.fixture for g in goals], jnp.int32),
+        goal_offset=jnp.asarray([g.offset for g in goals], f),
+        goal_used=jnp.asarray([i < len(spec.goals) for i in range(N_GOAL)]),
+        level=jnp.asarray(spec.level, jnp.int32),
+        step_limit=jnp.asarray(spec.step_limit, jnp.int32),
+        jitter=jnp.asarray(spec.jitter, f),
+        seed=jnp.asarray(spec.seed, jnp.int32),
+    )
+
+
+# ----------------------------------------------------------------------------- MJCF
+
+
+def _f(values) -> str:
+    return " ".join(f"{float(v):.6g}" for v in values)
+
+
+def _item_xml(body: str, item: Item, contype: int, conaffinity: int, visual: bool) -> str:
+    hx, hy, hz = item.half
+    col = (
+        f'<geom name="{body}_col" type="box" size="{_f(item.half)}" mass="{item.mass}" '
+        f'contype="{contype}" conaffinity="{conaffinity}" rgba="{item.rgba}" '
+        f'group="3" condim="3"/>'
+    )
+    shapes = []
+    if visual:
+        v = f'contype="0" conaffinity="0" mass="0" rgba="{item.rgba}"'
+        r = min(hx, hy)
+        if item.shape == "box":
+            shapes = [f'<geom type="box" size="{_f(item.half)}" {v}/>']
+        elif item.shape == "cylinder":
+            shapes = [f'<geom type="cylinder" size="{r} {hz}" {v}/>']
+        elif item.shape == "bowl":
+            shapes = [
+                f'<geom type="cylinder" size="{r * 0.6} {hz * 0.3}" pos="0 0 {-hz * 0.7}" {v}/>',
+                f'<geom type="cylinder" size="{r} {hz * 0.7}" pos="0 0 {hz * 0.3}" {v}/>',
+            ]
+        elif item.shape == "bottle":
+            shapes = [
+                f'<geom type="cylinder" size="{r} {hz * 0.65}" pos="0 0 {-hz * 0.35}" {v}/>',
+                f'<geom type="cylinder" size="{r * 0.4} {hz * 0.35}" pos="0 0 {hz * 0.65}" {v}/>',
+            ]
+        elif item.shape == "mug":
+            shapes = [
+                f'<geom type="cylinder" size="{r * 0.9} {hz}" {v}/>',
+                f'<geom type="capsule" fromto="{r * 0.9} 0 {hz * 0.5} {r * 0.9} 0 {-hz * 0.5}" '
+                f'size="{r * 0.25}" {v}/>',
+            ]
+    return (
+        f'<body name="{body}" pos="0 0 {hz}"><freejoint name="{body}_joint"/>'
+        + col
+        + "".join(shapes)
+        + "</body>"
+    )
+
+
+def _fixture_xml(body: str, fx: Fixture, visual: bool) -> str:
+    hx, hy, hz = fx.half
+    support = (
+        f'<geom name="{body}_col" type="box" size="{_f(fx.half)}" pos="0 0 {hz}" '
+        f'contype="{_FIX}" conaffinity="0" rgba="{fx.rgba}" group="3"/>'
+    )
+    vis = []
+    if visual:
+        v = f'contype="0" conaffinity="0" rgba="{fx.rgba}"'
+        dark = 'contype="0" conaffinity="0" rgba="0.1 0.1 0.1 1"'
+        if fx.kind == "plate":
+            vis = [f'<geom type="cylinder" size="{max(hx, hy)} {hz}" pos="0 0 {hz}" {v}/>']
+        else:
+            vis = [f'<geom type="box" size="{_f(fx.half)}" pos="0 0 {hz}" {v}/>']
+        if fx.kind == "basket":
+            t = 0.006
+            for sx, sy, px, py in (
+                (hx, t, 0, hy),
+                (hx, t, 0, -hy),
+                (t, hy, hx, 0),
+                (t, hy, -hx, 0),
+            ):
+                vis.append(
+                    f'<geom type="box" size="{sx} {sy} {fx.rim / 2}" '
+                    f'pos="{px} {py} {fx.rim / 2}" {v}/>'
+                )
+        if fx.kind == "stove":
+            for px, py in ((0.05, 0.05), (-0.05, -0.05), (0.05, -0.05), (-0.05, 0.05)):
+                vis.append(
+                    f'<geom type="cylinder" size="0.035 0.002" pos="{px} {py} {2 * hz}" {dark}/>'
+                )
+        if fx.drawer:
+            vis.append(
+                f'<geom type="box" size="0.002 {_DRAWER_HALF[1]} 0.04" '
+                f'pos="{-hx - 0.001} 0 {_DRAWER_FLOOR + 0.035}" {dark}/>'
+            )
+    return f'<body name="{body}" mocap="true">' + support + "".join(vis) + "</body>"
+
+
+def _drawer_xml(visual: bool) -> str:
+    dx, dy = _DRAWER_HALF
+    rgba = FIXTURES["drawer_cabinet"].rgba
+    wood = f'contype="0" conaffinity="0" rgba="{rgba}"'
+    vis = ""
+    if visual:
+        vis = (
+            f'<geom type="box" size="{dx} {dy} 0.005" pos="0 0 {_DRAWER_FLOOR - 0.005}" {wood}/>'
+            f'<geom type="box" size="0.006 {dy} 0.04" '
+            f'pos="{-dx - 0.006} 0 {_DRAWER_FLOOR + 0.03}" {wood}/>'
+            f'<geom type="capsule" fromto="{-dx - 0.03} -0.05 {_DRAWER_FLOOR + 0.03} '
+            f'{-dx - 0.03} 0.05 {_DRAWER_FLOOR + 0.03}" size="0.008" contype="0" '
+            f'conaffinity="0" rgba="0.8 0.8 0.8 1"/>'
+        )
+    return (
+        '<body name="drawer" mocap="true">'
+        f'<geom name="drawer_col" type="box" size="{dx} {dy} 0.005" '
+        f'pos="0 0 {_DRAWER_FLOOR - 0.005}" contype="{_FIX}" conaffinity="0" group="3" '
+        f'rgba="{rgba}"/>' + vis + "</body>"
+    )
+
+
+def scene_mjcf(spec: TaskSpec, timestep: float = 0.01, visual: bool = False) -> str:
+    """The scenario's MJCF text. `visual` adds look-only geoms (for rendering; the MJX
+    model is built without them so that every scenario has the same structure)."""
+    objs, fixes = _slots(spec)
+    bodies = [panda.arm_mjcf(contype=_ARM, conaffinity=0)]
+    for i, name in enumerate(fixes):
+        bodies.append(_fixture_xml(f"fixture{i}", FIXTURES[name or "plate"], visual and bool(name)))
+    bodies.append(_drawer_xml(visual and any(x and FIXTURES[x].drawer for x in fixes)))
+    for i, name in enumerate(objs):
+        item = ITEMS[name or "chocolate_pudding"]
+        bodies.append(_item_xml(f"object{i}", item, _OBJ, _TABLE | _FIX, visual and bool(name)))
+    bodies.append(_item_xml("obstacle", ITEMS[spec.obstacle], 0, _TABLE | _ARM | _OBJ, visual))
+    return f"""<mujoco model="{spec.name}">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{timestep}" iterations="4" ls_iterations="8" integrator="implicitfast">
+    <flag eulerdamp="disable"/>
+  </option>
+  <visual><global offwidth="480" offheight="360"/><quality shadowsize="2048"/></visual>
+  <default><geom solref="0.01 1" friction="0.8 0.01 0.001"/></default>
+  <asset>
+    <texture name="grid" type="2d" builtin="checker" rgb1="0.78 0.7 0.58" rgb2="0.74 0.66 0.54"
+      width="256" height="256"/>
+    <material name="table" texture="grid" texrepeat="6 6"/>
+  </asset>
+  <worldbody>
+    <light pos="0 -0.5 2" dir="0 0.25 -1" diffuse="0.8 0.8 0.8"/>
+    <light pos="-1 0.5 1.5" dir="0.6 -0.3 -1" diffuse="0.3 0.3 0.3"/>
+    <camera name="front" pos="0.75 0 0.75" xyaxes="0 1 0 -0.65 0 0.76" fovy="60"/>
+    <geom name="table" type="plane" size="0.8 0.8 0.05" material="table"
+      contype="{_TABLE}" conaffinity="0"/>
+    {"".join(bodies)}
+  </worldbody>
+</mujoco>"""
+
+
+# ----------------------------------------------------------------------------- indices
+
+
+class Index(NamedTuple):
+    """Static addresses, identical in every scenario (Python ints and tuples)."""
+
+    arm: ctl.ArmIndex
+    object_qadr: tuple[int, ...]
+    object_dadr: tuple[int, ...]
+    object_body: tuple[int, ...]
+    object_geom: tuple[int, ...]
+    obstacle_qadr: int
+    obstacle_dadr: int
+    obstacle_body: int
+    obstacle_geom: int
+    arm_geoms: tuple[int, ...]
+    fixture_mocap: tuple[int, ...]
+    drawer_mocap: int
+
+
+def _index(mj: mujoco.MjModel) -> Index:
+    def jnt(name):
+        return mj.joint(name)
+
+    arm = ctl.ArmIndex(
+        qpos=tuple(int(jnt(f"joint{i}").qposadr[0]) for i in range(1, 8)),
+        dof=tuple(int(jnt(f"joint{i}").dofadr[0]) for i in range(1, 8)),
+        finger_qpos=tuple(int(jnt(f"finger_{s}").qposadr[0]) for s in ("left", "right")),
+        finger_dof=tuple(int(jnt(f"finger_{s}").dofadr[0]) for s in ("left", "right")),
+        tcp_site=int(mj.site("tcp").id),
+        tcp_body=int(mj.site("tcp").bodyid[0]),
+    )
+    objs = [f"object{i}" for i in range(N_OBJ)]
+    return Index(
+        arm=arm,
+        object_qadr=tuple(int(jnt(f"{n}_joint").qposadr[0]) for n in objs),
+        object_dadr=tuple(int(jnt(f"{n}_joint").dofadr[0]) for n in objs),
+        object_body=tuple(int(mj.body(n).id) for n in objs),
+        object_geom=tuple(int(mj.geom(f"{n}_col").id) for n in objs),
+        obstacle_qadr=int(jnt("obstacle_joint").qposadr[0]),
+        obstacle_dadr=int(jnt("obstacle_joint").dofadr[0]),
+        obstacle_body=int(mj.body("obstacle").id),
+        obstacle_geom=int(mj.geom("obstacle_col").id),
+        arm_geoms=tuple(int(mj.geom(f"{c[0]}_col").id) for c in panda.ARM_CAPSULES),
+        fixture_mocap=tuple(int(mj.body_mocapid[mj.body(f"fixture{i}").id]) for i in range(N_FIX)),
+        drawer_mocap=int(mj.body_mocapid[mj.body("drawer").id]),
+    )
+
+
+# ----------------------------------------------------------------------------- math
+
+
+def _mat_to_quat(r: jax.Array) -> jax.Array:
+    """(3, 3) rotation -> (4,) unit quaternion (w, x, y, z); Shepperd's branch choice."""
+    tr = jnp.trace(r)
+    cands = jnp.stack(
+        [
+            jnp.stack([1 + tr, r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]]),
+            jnp.stack(
+                [r[2, 1] - r[1, 2], 1 + 2 * r[0, 0] - tr, r[0, 1] + r[1, 0], r[0, 2] + r[2, 0]]
+            ),
+            jnp.stack(
+                [r[0, 2] - r[2, 0], r[0, 1] + r[1, 0], 1 + 2 * r[1, 1] - tr, r[1, 2] + r[2, 1]]
+            ),
+            jnp.stack(
+                [r[1, 0] - r[0, 1], r[0, 2] + r[2, 0], r[1, 2] + r[2, 1], 1 + 2 * r[2, 2] - tr]
+            ),
+        ]
+    )
+    q = cands[jnp.argmax(jnp.stack([tr, r[0, 0], r[1, 1], r[2, 2]]))]
+    q = q / jnp.linalg.norm(q)
+    return q * jnp.where(q[0] < 0, -1.0, 1.0)
+
+
+def _yaw_quat(yaw: jax.Array) -> jax.Array:
+    return jnp.stack([jnp.cos(yaw / 2), 0.0 * yaw, 0.0 * yaw, jnp.sin(yaw / 2)])
+
+
+def _angle_diff(a: jax.Array, b: jax.Array) -> jax.Array:
+    """|a - b| wrapped to [0, pi]."""
+    return jnp.abs(jnp.arctan2(jnp.sin(a - b), jnp.cos(a - b)))
+
+
+# ----------------------------------------------------------------------------- layout
+
+
+def goal_xy(p: Params, fix: jax.Array, g: int) -> jax.Array:
+    """(2,) where goal g puts its object's centre (the expert's place point), metres."""
+    base = fix[p.goal_fix[g]] + p.goal_offset[g]
+    shift = p.fix_half[p.goal_fix[g], 0] + 0.5 * DRAWER_TRAVEL - 0.01
+    drawer = base - jnp.stack([shift, 0.0 * shift])
+    return jnp.where(p.goal_rel[g] == IN_DRAWER, drawer, base)
+
+
+def goal_z(p: Params, g: int) -> jax.Array:
+    """() height of the surface goal g's object ends on, metres."""
+    top = p.fix_top[p.goal_fix[g]]
+    return jnp.select(
+        [p.goal_rel[g] == IN_DRAWER, p.goal_rel[g] == RIGHT_OF], [_DRAWER_FLOOR, 0.0], top
+    )
+
+
+def sample_layout(p: Params, key: jax.Array, obstacle_free: jax.Array):
+    """Random placements around the nominal layout.
+
+    Returns fixture xy (N_FIX, 2), object xyz (N_OBJ, 3), object yaw (N_OBJ,) and the
+    obstacle xyz (3,): level I next to the first goal's object, level II on its path.
+    """
+    kf, ko, kyaw, kobs = jax.random.split(key, 4)
+    used_f = p.fix_used[:, None]
+    fix = p.fix_xy + used_f * jax.random.uniform(kf, (N_FIX, 2), minval=-p.jitter, maxval=p.jitter)
+    noise = jax.random.uniform(ko, (N_OBJ, 2), minval=-p.jitter, maxval=p.jitter)
+    on = jnp.clip(p.obj_on, 0, N_FIX - 1)
+    inner = p.fix_inner[on]
+    on_fix = p.obj_on >= 0
+    xy = jnp.where(
+        on_fix[:, None],
+        fix[on] + jnp.clip(0.3 * noise, -inner, inner),
+        p.obj_xy + noise * p.obj_used[:, None],
+    )
+    z = jnp.where(on_fix, p.fix_top[on], 0.0) + p.obj_half[:, 2]
+    obj = jnp.concatenate([xy, z[:, None]], axis=1)
+    yaw = jax.random.uniform(kyaw, (N_OBJ,), minval=-0.3, maxval=0.3) * p.obj_used
+    obs_xy = jnp.where(obstacle_free, jnp.asarray(PARK), _place_obstacle(p, kobs, fix, obj))
+    obs = jnp.concatenate([obs_xy, p.obs_half[2:]])
+    return fix, obj, yaw, obs
+
+
+def _footprints(p: Params, fix: jax.Array, obj: jax.Array):
+    """Centres (M, 2) and radii (M,) of every fixture and object footprint."""
+    drawer_c = fix[jnp.clip(p.drawer_fix, 0, N_FIX - 1)] - jnp.asarray([0.19, 0.0])
+    drawer_r = jnp.where(p.drawer_fix >= 0, 0.12, 0.0)
+    centres = jnp.concatenate([fix, drawer_c[None], obj[:, :2]])
+    radii = jnp.concatenate(
+        [
+            jnp.linalg.norm(p.fix_half[:, :2], axis=1),
+            drawer_r[None],
+            jnp.linalg.norm(p.obj_half[:, :2], axis=1),
+        ]
+    )
+    return centres, radii
+
+
+def _place_obstacle(p: Params, key: jax.Array, fix: jax.Array, obj: jax.Array) -> jax.Array:
+    """32 candidates; keeps the allowed one with the most clearance from every footprint.
+
+    Level I: 1.5-4.5 cm from the first goal's object, >= 60 deg off its path and >= 50 deg
+    off the direction to the robot (-x), so it crowds the grasp but is solvable. Level II:
+    40-60 % of the way along the straight path from that object to its place point.
+    """
+    r_obs = jnp.linalg.norm(p.obs_half[:2])
+    g_obj = p.goal_obj[0]
+    src = obj[g_obj, :2]
+    dst = goal_xy(p, fix, 0)
+    ka, kb = jax.random.split(key)
+    n = 32
+    r_obj = jnp.linalg.norm(p.obj_half[g_obj, :2])
+    path = jnp.arctan2(dst[1] - src[1], dst[0] - src[0])
+    ang = jax.random.uniform(ka, (n,), minval=-math.pi, maxval=math.pi)
+    gap = jax.random.uniform(kb, (n,), minval=0.015, maxval=0.045)
+    near = src[None, :] + (r_obj + r_obs + gap)[:, None] * jnp.stack(
+        [jnp.cos(ang), jnp.sin(ang)], 1
+    )
+    ok_near = (_angle_diff(ang, path) >= math.radians(60)) & (
+        _angle_diff(ang, math.pi) >= math.radians(50)
+    )
+    u = 0.4 + 0.2 * (ang + math.pi) / (2 * math.pi)
+    lateral = 0.03 * (gap - 0.03)
+    direction = (dst - src) / jnp.linalg.norm(dst - src)
+    normal = jnp.stack([-direction[1], direction[0]])
+    on_path = src[None, :] + u[:, None] * (dst - src)[None, :] + lateral[:, None] * normal[None, :]
+    level1 = p.level == 1
+    cand = jnp.where(level1, near, on_path)
+    ok = jnp.where(level1, ok_near, True)
+    centres, radii = _footprints(p, fix, obj)
+    gaps = jnp.linalg.norm(cand[:, None, :] - centres[None, :, :], axis=-1) - radii[None, :] - r_obs
+    # The goal's own object is allowed to be close in level I (that is the point).
+    own = jnp.arange(centres.shape[0]) == (N_FIX + 1 + g_obj)
+    clearance = jnp.min(jnp.where(level1 & own[None, :], 1.0, gaps), axis=1)
+    return cand[jnp.argmax(jnp.where(ok, clearance, clearance - 10.0))]
+
+
+# ----------------------------------------------------------------------------- reset/step
+
+
+def _kin(m: mjx.Model, d: mjx.Data) -> mjx.Data:
+    return mjx.com_pos(m, mjx.kinematics(m, d))
+
+
+def reset(m: mjx.Model, p: Params, idx: Index, key: jax.Array, obstacle_free) -> State:
+    """Initial state from a key (see `Tabletop.reset` for the seeded episodes)."""
+    fix, obj, yaw, obs = sample_layout(p, key, obstacle_free)
+    d = mjx.make_data(m)
+    dtype = d.qpos.dtype
+    qpos = d.qpos.at[jnp.asarray(idx.arm.qpos)].set(jnp.asarray(panda.HOME_Q, dtype))
+    qpos = qpos.at[jnp.asarray(idx.arm.finger_qpos)].set(panda.FINGER_MAX)
+    for i, adr in enumerate(idx.object_qadr):
+        qpos = qpos.at[adr : adr + 3].set(obj[i]).at[adr + 3 : adr + 7].set(_yaw_quat(yaw[i]))
+    qpos = qpos.at[idx.obstacle_qadr : idx.obstacle_qadr + 3].set(obs)
+    qpos = qpos.at[idx.obstacle_qadr + 3 : idx.obstacle_qadr + 7].set(jnp.asarray([1.0, 0, 0, 0]))
+    mocap = d.mocap_pos
+    for i, mid in enumerate(idx.fixture_mocap):
+        mocap = mocap.at[mid].set(jnp.concatenate([fix[i], jnp.zeros(1, dtype)]))
+    drawer_base = jnp.where(
+        p.drawer_fix >= 0, fix[jnp.clip(p.drawer_fix, 0, N_FIX - 1)], jnp.asarray((1.5, -1.5))
+    )
+    mocap = mocap.at[idx.drawer_mocap].set(jnp.concatenate([drawer_base, jnp.zeros(1, dtype)]))
+    d = _kin(m, d.replace(qpos=qpos, mocap_pos=mocap))
+    f, i32 = jnp.asarray(False), jnp.int32
+    return State(
+        data=d,
+        target_pos=d.site_xpos[idx.arm.tcp_site],
+        target_rot=d.site_xmat[idx.arm.tcp_site],
+        fingers=jnp.asarray(panda.FINGER_MAX, dtype),
+        attached=jnp.asarray(-1, i32),
+        attach_pos=jnp.zeros(3, dtype),
+        attach_rot=jnp.eye(3, dtype=dtype),
+        drawer=jnp.zeros((), dtype),
+        drawer_grip=jnp.zeros((), dtype),
+        obstacle_start=d.xpos[idx.obstacle_body],
+        collided=f,
+        robot_contact=f,
+        success=f,
+        done=f,
+        first_collision=jnp.asarray(-1, i32),
+        steps=jnp.asarray(0, i32),
+        layout=fix,
+        obstacle_free=jnp.asarray(obstacle_free),
+        object_start=d.xpos[jnp.asarray(idx.object_body)],
+    )
+
+
+def grasp_points(p: Params, idx: Index, state: State) -> jax.Array:
+    """(N_OBJ + 1, 3) grasp points of the objects and of the drawer handle, metres."""
+    d = state.data
+    objs = d.xpos[jnp.asarray(idx.object_body)] + jnp.concatenate(
+        [jnp.zeros((N_OBJ, 2), d.xpos.dtype), p.obj_grasp_dz[:, None]], axis=1
+    )
+    objs = jnp.where(p.obj_used[:, None], objs, 9.0)
+    handle = drawer_handle(p, idx, state)
+    return jnp.concatenate([objs, handle[None]])
+
+
+def drawer_handle(p: Params, idx: Index, state: State) -> jax.Array:
+    """(3,) the drawer handle's grasp point, metres (far away when there is no drawer)."""
+    base = state.data.mocap_pos[idx.drawer_mocap]
+    h = base + jnp.asarray([-_DRAWER_HALF[0] - 0.03, 0.0, _DRAWER_FLOOR + 0.03], base.dtype)
+    return jnp.where(p.drawer_fix >= 0, h, 9.0)
+
+
+def step(
+    m: mjx.Model,
+    p: Params,
+    idx: Index,
+    cfg: ctl.ControllerConfig,
+    substeps: int,
+    state: State,
+    action: jax.Array,
+) -> State:
+    """One 20 Hz control step; done episodes are returned unchanged."""
+    new = _step(m, p, idx, cfg, substeps, state, action)
+    return jax.tree.map(lambda a, b: jnp.where(state.done, a, b), state, new)
+
+
+def _step(m, p, idx: Index, cfg, n: int, state: State, action: jax.Array) -> State:
+    arm = idx.arm
+    d = state.data
+    dtype = d.qpos.dtype
+    action = jnp.clip(jnp.asarray(action, dtype), -1.0, 1.0)
+    qadr, dadr = jnp.asarray(arm.qpos), jnp.asarray(arm.dof)
+    fadr, fdof = jnp.asarray(arm.finger_qpos), jnp.asarray(arm.finger_dof)
+    q_old = d.qpos[qadr]
+    q_new, target_pos, target_rot = ctl.ik_step(
+        m, d, arm, cfg, state.target_pos, state.target_rot, action
+    )
+    tcp_old, rot_old = d.site_xpos[arm.tcp_site], d.site_xmat[arm.tcp_site]
+
+    # Gripper: attach on close, release on open.
+    closing = action[6] > 0
+    gp = grasp_points(p, idx, state)
+    dist = jnp.linalg.norm(gp - tcp_old[None, :], axis=1)
+    near = jnp.argmin(dist).astype(jnp.int32)
+    grab = closing & (state.attached < 0) & (dist[near] < GRASP_RADIUS)
+    attached = jnp.where(grab, near, jnp.where(closing, state.attached, -1)).astype(jnp.int32)
+    obj_body = jnp.asarray(idx.object_body)
+    safe = jnp.clip(near, 0, N_OBJ - 1)
+    rel_pos = jnp.where(grab, rot_old.T @ (d.xpos[obj_body[safe]] - tcp_old), state.attach_pos)
+    rel_rot = jnp.where(grab, rot_old.T @ d.xmat[obj_body[safe]], state.attach_rot)
+    drawer_grip = jnp.where(grab, tcp_old[0] + state.drawer, state.drawer_grip)
+    holding = (attached >= 0) & (attached < N_OBJ)
+    held = jnp.clip(attached, 0, N_OBJ - 1)
+    finger_min = jnp.where(holding, jnp.minimum(p.obj_half[held, 1], panda.FINGER_MAX), 0.0)
+    fingers = jnp.clip(
+        state.fingers + jnp.where(closing, -cfg.finger_step, cfg.finger_step),
+        finger_min,
+        panda.FINGER_MAX,
+    )
+
+    # The drawer slides with the TCP's x while grasped (positions from the old TCP; the
+    # one-step lag is 1 cm at most).
+    drawer = jnp.where(
+        attached == N_OBJ, jnp.clip(drawer_grip - tcp_old[0], 0.0, DRAWER_TRAVEL), state.drawer
+    )
+    base = state.data.mocap_pos[idx.drawer_mocap]
+    drawer_x = jnp.where(
+        p.drawer_fix >= 0, state.layout[jnp.clip(p.drawer_fix, 0, N_FIX - 1), 0], base[0]
+    )
+    mocap = d.mocap_pos.at[idx.drawer_mocap, 0].set(
+        jnp.where(p.drawer_fix >= 0, drawer_x - drawer, base[0])
+    )
+
+    # The held object rides with the TCP: pose from the relative pose, velocity from a
+    # one-step estimate, weight cancelled so that gravity does not drag it in substeps.
+    held_qadr = jnp.asarray(idx.object_qadr)[held]
+    held_dadr = jnp.asarray(idx.object_dadr)[held]
+    mass = jnp.asarray(m.body_subtreemass)[obj_body[held]]
+    weight = -mass * jnp.asarray(m.opt.gravity)
+    xfrc = jnp.where(
+        holding, jnp.zeros_like(d.xfrc_applied).at[obj_body[held], :3].set(weight), 0.0
+    )
+    held_pos_old = tcp_old + rot_old @ rel_pos
+    held_quat_old = _mat_to_quat(rot_old @ rel_rot)
+
+    def place_held(qpos, qvel, pos, quat, vel):
+        qpos_h = (
+            qpos.at[held_qadr + jnp.arange(3)].set(pos).at[held_qadr + 3 + jnp.arange(4)].set(quat)
+        )
+        qvel_h = qvel.at[held_dadr + jnp.arange(6)].set(jnp.concatenate([vel, jnp.zeros(3, dtype)]))
+        return jnp.where(holding, qpos_h, qpos), jnp.where(holding, qvel_h, qvel)
+
+    # The arm's linear TCP velocity over the step, for the held object: J dq / dt.
+    jacp, _ = mjx.jac(m, d, tcp_old, arm.tcp_body)
+    v_held = jacp[dadr].T @ (q_new - q_old) / cfg.ctrl_dt
+    qpos0, qvel0 = place_held(d.qpos, d.qvel, held_pos_old, held_quat_old, v_held)
+    d = d.replace(qpos=qpos0, qvel=qvel0, mocap_pos=mocap, xfrc_applied=xfrc)
+    v_arm = (q_new - q_old) / cfg.ctrl_dt
+
+    def substep(k, d):
+        frac = k.astype(dtype) / n
+        qpos = d.qpos.at[qadr].set(q_old + frac * (q_new - q_old)).at[fadr].set(fingers)
+        qvel = d.qvel.at[dadr].set(v_arm).at[fdof].set(0.0)
+        return mjx.step(m, d.replace(qpos=qpos, qvel=qvel))
+
+    d = jax.lax.fori_loop(0, n, substep, d)
+    qpos = d.qpos.at[qadr].set(q_new).at[fadr].set(fingers)
+    qvel = d.qvel.at[dadr].set(0.0).at[fdof].set(0.0)
+    d = _kin(m, d.replace(qpos=qpos, qvel=qvel, xfrc_applied=jnp.zeros_like(xfrc)))
+    # Re-seat the held object exactly on the TCP (its xpos follows at the next kinematics).
+    tcp_new, rot_new = d.site_xpos[arm.tcp_site], d.site_xmat[arm.tcp_site]
+    qpos, qvel = place_held(
+        d.qpos, d.qvel, tcp_new + rot_new @ rel_pos, _mat_to_quat(rot_new @ rel_rot), v_held
+    )
+    d = d.replace(qpos=qpos, qvel=qvel)
+
+    steps = state.steps + 1
+    settling = steps <= SETTLE_STEPS
+    obstacle_now = d.xpos[idx.obstacle_body]
+    obstacle_start = jnp.where(settling, obstacle_now, state.obstacle_start)
+    object_start = jnp.where(settling, d.xpos[obj_body], state.object_start)
+    moved = jnp.sum(jnp.abs(obstacle_now - obstacle_start))
+    collided_now = (moved > COLLISION_THRESHOLD) & ~state.obstacle_free & ~settling
+    contact = _robot_obstacle_contact(idx, d, attached)
+    first = jnp.where(collided_now & ~state.collided, steps, state.first_collision)
+    new = state._replace(
+        data=d,
+        target_pos=target_pos,
+        target_rot=target_rot,
+        fingers=fingers,
+        attached=attached,
+        attach_pos=rel_pos,
+        attach_rot=rel_rot,
+        drawer=drawer,
+        drawer_grip=drawer_grip,
+        obstacle_start=obstacle_start,
+        object_start=object_start,
+        collided=state.collided | collided_now,
+        robot_contact=state.robot_contact | contact,
+        first_collision=first,
+        steps=steps,
+    )
+    ok = success(p, idx, new) & ~settling
+    return new._replace(success=state.success | ok, done=state.done | ok | (steps >= p.step_limit))
+
+
+def _robot_obstacle_contact(idx: Index, d: mjx.Data, attached: jax.Array) -> jax.Array:
+    """Any penetrating contact between the obstacle and an arm geom or the held object."""
+    con = d._impl.contact
+    g = con.geom
+    arm = jnp.asarray(idx.arm_geoms)
+    obj_geoms = jnp.asarray(idx.object_geom)
+    holding = (attached >= 0) & (attached < N_OBJ)
+    held_geom = jnp.where(holding, obj_geoms[jnp.clip(attached, 0, N_OBJ - 1)], -2)
+    other = jnp.where(g[:, 0] == idx.obstacle_geom, g[:, 1], g[:, 0])
+    involves = (g[:, 0] == idx.obstacle_geom) | (g[:, 1] == idx.obstacle_geom)
+    is_robot = jnp.any(other[:, None] == arm[None, :], axis=1) | (other == held_geom)
+    return jnp.any(involves & is_robot & (con.dist < 0))
+
+
+def goal_satisfied(p: Params, idx: Index, state: State, g: int) -> jax.Array:
+    """() bool: goal g holds (its object released and resting as the relation asks)."""
+    d = state.data
+    o, fi = p.goal_obj[g], p.goal_fix[g]
+    pos = d.xpos[jnp.asarray(idx.object_body)][o]
+    bottom = pos[2] - p.obj_half[o, 2]
+    free = state.attached != o
+    base = d.mocap_pos[jnp.asarray(idx.fixture_mocap)][fi]
+    inside_fix = jnp.all(jnp.abs(pos[:2] - base[:2]) <= p.fix_inner[fi])
+    on = inside_fix & (jnp.abs(bottom - p.fix_top[fi]) < 0.01)
+    into = inside_fix & (bottom < p.fix_top[fi] + p.fix_rim[fi] - 0.02)
+    right = (jnp.linalg.norm(pos[:2] - base[:2] - p.goal_offset[g]) <= 0.05) & (bottom < 0.01)
+    dpos = d.mocap_pos[idx.drawer_mocap]
+    in_drawer = (
+        jnp.all(jnp.abs(pos[:2] - dpos[:2]) <= jnp.asarray(_DRAWER_HALF))
+        & (state.drawer >= 0.1)
+        & (jnp.abs(bottom - _DRAWER_FLOOR) < 0.01)
+    )
+    rel = p.goal_rel[g]
+    held = jnp.select([rel == ON, rel == IN, rel == RIGHT_OF], [on, into, right], in_drawer)
+    return (held & free) | ~p.goal_used[g]
+
+
+def success(p: Params, idx: Index, state: State) -> jax.Array:
+    """() bool: every goal holds."""
+    ok = jnp.asarray(True)
+    for g in range(N_GOAL):
+        ok = ok & goal_satisfied(p, idx, state, g)
+    return ok
+
+
+def obstacle_spheres(p: Params, idx: Index, state: State, num: int = 4) -> geometry.Spheres:
+    """`num` spheres enclosing the obstacle's box (a vertical stack), for barriers.
+
+    The box (hx, hy, hz) is cut into `num` slabs of height 2 hz / num; each slab's bounding
+    sphere has radius sqrt(hx^2 + hy^2 + (hz / num)^2), so the union covers the box at any
+    yaw. Returns K = num spheres with traced centres (metres).
+    """
+    hx, hy, hz = p.obs_half
+    k = jnp.arange(num, dtype=hz.dtype)
+    offsets = jnp.stack([0.0 * k, 0.0 * k, -hz + (2 * k + 1) * hz / num], axis=1)
+    rot = state.data.xmat[idx.obstacle_body]
+    centres = state.data.xpos[idx.obstacle_body][None, :] + offsets @ rot.T
+    radius = jnp.sqrt(hx * hx + hy * hy + (hz / num) ** 2)
+    return geometry.Spheres(centres, jnp.full((num,), radius))
+
+
+# ----------------------------------------------------------------------------- the env
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Tabletop:
+    """A built scenario: models, parameters, and its pure `reset` and `step`.
+
+    `env.reset(episode)` and `env.step(state, action)` run one compiled program shared by
+    all 32 scenarios (the models and params are arguments, not constants); vmap them over
+    episodes freely. Not a pytree.
+
+    Attributes:
+      spec: the scenario. mj_model: the MuJoCo model with look-only geoms (rendering).
+      mjx_model: the collision-only model, MJX's JAX implementation.
+      model_arrays: its `VARYING_FIELDS` (see `scene_model`). params: `Params`.
+      index: static addresses. controller: the controller. substeps: physics steps per
+      control step (ctrl_dt / timestep).
+    """
+
+    spec: TaskSpec
+    mj_model: mujoco.MjModel
+    mjx_model: mjx.Model
+    model_arrays: dict
+    params: Params
+    index: Index
+    controller: ctl.ControllerConfig
+    substeps: int
+
+    @property
+    def step_limit(self) -> int:
+        return self.spec.step_limit
+
+    @property
+    def num_objects(self) -> int:
+        return len(self.spec.objects)
+
+    def reset(self, episode, obstacle_free=False) -> State:
+        """Seeded initial state `episode` (0..49 are the scenario's benchmark set).
+
+        Args:
+          episode: () int. obstacle_free: park the obstacle out of reach.
+        """
+        key = jax.random.fold_in(jax.random.PRNGKey(self.params.seed), episode)
+        return _reset_jit(
+            self.model_arrays, self.params, self.index, key, jnp.asarray(obstacle_free)
+        )
+
+    def reset_from_key(self, key: jax.Array, obstacle_free=False) -> State:
+        return _reset_jit(
+            self.model_arrays, self.params, self.index, key, jnp.asarray(obstacle_free)
+        )
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """One 20 Hz control step with a (7,) normalised action."""
+        return _step_jit(
+            self.model_arrays,
+            self.params,
+            self.index,
+            self.controller,
+            self.substeps,
+            state,
+            action,
+        )
+
+    def tcp(self, state: State) -> jax.Array:
+        """(3,) TCP position, metres."""
+        return state.data.site_xpos[self.index.arm.tcp_site]
+
+    def object_pos(self, state: State) -> jax.Array:
+        """(N_OBJ, 3) object centres, metres (slots beyond `num_objects` are parked)."""
+        return state.data.xpos[jnp.asarray(self.index.object_body)]
+
+    def obstacle_pos(self, state: State) -> jax.Array:
+        """(3,) obstacle centre, metres."""
+        return state.data.xpos[self.index.obstacle_body]
+
+    def obstacle_spheres(self, state: State, num: int = 4) -> geometry.Spheres:
+        return obstacle_spheres(self.params, self.index, state, num)
+
+    def success(self, state: State) -> jax.Array:
+        return success(self.params, self.index, state)
+
+
+# Model fields that differ between scenarios (sizes, masses, layout defaults). Everything
+# else is identical by construction, so one template model is a compile-time constant
+# (MJX runs ~500x slower on CPU with the whole model as a traced argument) and these
+# leaves are the only traced model inputs.
+VARYING_FIELDS = (
+    "opt",
+    "qpos0",
+    "qpos_spring",
+    "body_pos",
+    "body_ipos",
+    "body_mass",
+    "body_subtreemass",
+    "body_inertia",
+    "body_invweight0",
+    "dof_invweight0",
+    "dof_M0",
+    "geom_size",
+    "geom_aabb",
+    "geom_rbound",
+    "geom_pos",
+    "geom_rgba",
+    "cam_poscom0",
+    "light_poscom0",
+    "stat",
+)
+_TEMPLATE: dict[str, mjx.Model] = {}
+
+
+def _template() -> mjx.Model:
+    if "model" not in _TEMPLATE:
+        from jaxsafe.scenes import suites
+
+        spec = next(iter(suites.task_specs().values()))
+        mj = mujoco.MjModel.from_xml_string(scene_mjcf(spec, visual=False))
+        _TEMPLATE["model"] = mjx.put_model(mj, impl="jax")
+    return _TEMPLATE["model"]
+
+
+def scene_model(arrays: dict) -> mjx.Model:
+    """The scenario's MJX model inside a traced function: the shared template with the
+    scenario's `VARYING_FIELDS` (a dict of arrays, `Tabletop.model_arrays`)."""
+    return _template().replace(**arrays)
+
+
+def _static_signature(m: mjx.Model) -> list:
+    """Every non-varying field, for checking that a scenario fits the template."""
+    out = []
+    for f in dataclasses.fields(m):
+        if f.name in VARYING_FIELDS or f.name.startswith("name") or f.name in ("names", "_sizes"):
+            continue
+        value = getattr(m, f.name)
+        if isinstance(value, (np.ndarray, jax.Array)):
+            out.append((f.name, np.asarray(value).shape, np.asarray(value).tobytes()))
+        elif not dataclasses.is_dataclass(value):
+            out.append((f.name, repr(value)))
+    return out
+
+
+# MJX broadcasts implicitly across ranks; allow it locally even where the user (or a
+# strict test suite) raises on rank promotion.
+def _reset_fn(arrays, p, idx, key, obstacle_free):
+    with jax.numpy_rank_promotion("allow"):
+        return reset(scene_model(arrays), p, idx, key, obstacle_free)
+
+
+def _step_fn(arrays, p, idx, cfg, substeps, state, action):
+    with jax.numpy_rank_promotion("allow"):
+        return step(scene_model(arrays), p, idx, cfg, substeps, state, action)
+
+
+_reset_jit = jax.jit(_reset_fn, static_argnums=(2,))
+_step_jit = jax.jit(_step_fn, static_argnums=(2, 3, 4))
+
+
+def build(
+    spec: TaskSpec, *, timestep: float = 0.01, controller: ctl.ControllerConfig | None = None
+) -> Tabletop:
+    """Builds a scenario: MJCF -> MuJoCo models (visual, collision-only) -> MJX model."""
+    controller = controller or ctl.ControllerConfig()
+    substeps = round(controller.ctrl_dt / timestep)
+    if not math.isclose(substeps * timestep, controller.ctrl_dt):
+        raise ValueError(f"timestep {timestep} must divide ctrl_dt {controller.ctrl_dt}")
+    visual = mujoco.MjModel.from_xml_string(scene_mjcf(spec, timestep, visual=True))
+    collision = mujoco.MjModel.from_xml_string(scene_mjcf(spec, timestep, visual=False))
+    model = mjx.put_model(collision, impl="jax")
+    if _static_signature(model) != _static_signature(_template()):
+        raise ValueError(f"scenario {spec.name!r} does not share the scenes' MJX structure")
+    return Tabletop(
+        spec=spec,
+        mj_model=visual,
+        mjx_model=model,
+        model_arrays={k: getattr(model, k) for k in VARYING_FIELDS},
+        params=make_params(spec),
+        index=_index(collision),
+        controller=controller,
+        substeps=substeps,
+    )
