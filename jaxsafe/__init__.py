@@ -10,6 +10,7 @@ from jaxsafe.geometry import (
     approx_ellipsoid_sphere_distance,
     ellipsoid_sphere_distance,
 )
+from jaxsafe.solvers import Correction, Status, correct
 
 __version__ = "0.1.0"
 
@@ -23,4 +24,7 @@ __all__ = [
     "cbf_residuals",
     "approx_ellipsoid_sphere_distance",
     "ellipsoid_sphere_distance",
+    "correct",
+    "Correction",
+    "Status",
 ]

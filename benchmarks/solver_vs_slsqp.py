@@ -1,0 +1,390 @@
+"""jaxsafe.correct against scipy SLSQP on the paper's problem (eq. 11), and its throughput.
+
+Instances: H = 10 actions of dimension 7, K = 1-4 sphere obstacles, the single-integrator
+predictor, chunks heading into the first obstacle (the others scattered along the path),
+p_0 outside every margin (B_0 > 0). Two settings:
+  paper  semi-axes (0.06, 0.12, 0.11) m, d_safe 0.01 m, gamma 0.9, 0.01 m per unit per step,
+         speeds 0.5-1.5 units (the normalised action space of pi0.5-LIBERO)
+  hard   gamma 0.2 (a much tighter chain), speeds 1.5-3 units, obstacles closer
+Reference: SLSQP with analytic Jacobians (the authors' settings: maxiter 50, ftol 1e-8) from
+delta = 0, and the best of that and 4 random starts ("best-of-starts").
+Throughput: jit(vmap(correct)) at each batch size, instances grouped by K (a batch has one
+K, as a scene does), against SLSQP's one-by-one rate on the same machine.
+
+Run from the repository root:
+  python benchmarks/solver_vs_slsqp.py                       # CPU: writes *_cpu.json/.md
+  python benchmarks/solver_vs_slsqp.py --batch-sizes 1 64 1024 8192 65536   # e.g. on a GPU
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from importlib import metadata
+
+# SLSQP solves 30-variable problems: BLAS threads only contend (measured ~5x slower with the
+# default thread pool on the shared 2-core CPU). Set before numpy loads OpenBLAS.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import numpy as np  # noqa: E402
+
+SETTINGS = {
+    "paper": dict(gamma=0.9, d_safe=0.01, speed=(0.5, 1.5), clearance=(0.005, 0.06)),
+    "hard": dict(gamma=0.2, d_safe=0.01, speed=(1.5, 3.0), clearance=(0.0, 0.04)),
+}
+SEMI_AXES = np.array([0.06, 0.12, 0.11])
+STEP = 0.01  # metres per unit per step: dt 0.05 s x scale 0.2 (the paper's released code)
+H, D = 10, 7
+
+
+# ----------------------------------------------------------------------------------------
+# Instances and the numpy reference (analytic Jacobians).
+
+
+def _approx_distance(p, c, rho):
+    """Paper eqs. 4-6 (as simplified in jaxsafe.geometry): (..., 3) p, c -> (...)."""
+    v = c - p
+    s = np.linalg.norm(v, axis=-1)
+    t = np.linalg.norm(v / SEMI_AXES, axis=-1)
+    return s - s / t - rho
+
+
+def _approx_distance_grad_p(p, c):
+    v = c - p
+    s = np.linalg.norm(v, axis=-1, keepdims=True)
+    t = np.linalg.norm(v / SEMI_AXES, axis=-1, keepdims=True)
+    dv = v / s * (1.0 - 1.0 / t) + s * v / (SEMI_AXES**2 * t**3)
+    return -dv
+
+
+def make_instances(n, setting, seed):
+    """n instances: dicts with actions (H, D), p0 (3,), centers (K, 3), radii (K,)."""
+    cfg = SETTINGS[setting]
+    rng = np.random.default_rng(seed)
+    out = []
+    while len(out) < n:
+        k = int(rng.integers(1, 5))
+        p0 = rng.uniform(-0.3, 0.3, 3)
+        u = rng.normal(size=3)
+        u /= np.linalg.norm(u)
+        speed = rng.uniform(*cfg["speed"])
+        actions = rng.normal(0.0, 0.3, (H, D))
+        actions[:, :3] = speed * u + rng.normal(0.0, 0.15 * speed, (H, 3))
+        path = p0 + STEP * np.cumsum(actions[:, :3], axis=0)
+        radii = rng.uniform(0.02, 0.06, k)
+        centers = np.empty((k, 3))
+        # The first obstacle straight ahead, its surface `clearance` beyond the margin.
+        extent = 1.0 / np.linalg.norm(u / SEMI_AXES)
+        ahead = extent + radii[0] + cfg["d_safe"] + rng.uniform(*cfg["clearance"])
+        centers[0] = p0 + ahead * u + rng.normal(0.0, 0.01, 3)
+        for i in range(1, k):
+            centers[i] = path[rng.integers(H)] + rng.normal(0.0, 0.08, 3)
+        b0 = _approx_distance(p0[None], centers, radii) - cfg["d_safe"]
+        if np.min(b0) <= 1e-3:
+            continue  # p0 must start outside every margin
+        out.append(dict(actions=actions, p0=p0, centers=centers, radii=radii))
+    return out
+
+
+def residuals_np(delta, inst, gamma, d_safe):
+    """(H*K,) residuals B_j - (1-gamma) B_{j-1} of actions + delta (flat (3H,))."""
+    a = inst["actions"][:, :3] + delta.reshape(H, 3)
+    pos = inst["p0"] + STEP * np.concatenate([np.zeros((1, 3)), np.cumsum(a, axis=0)])
+    b = _approx_distance(pos[:, None], inst["centers"][None], inst["radii"][None]) - d_safe
+    return (b[1:] - (1.0 - gamma) * b[:-1]).reshape(-1)
+
+
+def jacobian_np(delta, inst, gamma):
+    """(H*K, 3H) analytic Jacobian of `residuals_np`."""
+    a = inst["actions"][:, :3] + delta.reshape(H, 3)
+    pos = inst["p0"] + STEP * np.concatenate([np.zeros((1, 3)), np.cumsum(a, axis=0)])
+    k = inst["radii"].shape[0]
+    grad = _approx_distance_grad_p(pos[:, None], inst["centers"][None])  # (H+1, K, 3)
+    # dp_j/d delta_i = STEP * I for i < j.
+    lower = np.tril(np.ones((H + 1, H)), -1)  # (H+1, H): 1 where i < j
+    jb = STEP * grad[:, :, None, :] * lower[:, None, :, None]  # (H+1, K, H, 3)
+    jr = jb[1:] - (1.0 - gamma) * jb[:-1]
+    return jr.reshape(H * k, 3 * H)
+
+
+def slsqp(inst, gamma, d_safe, x0=None, maxiter=50, ftol=1e-8):
+    """SLSQP with analytic Jacobians; returns (delta (3H,), success, nit)."""
+    from scipy.optimize import minimize
+
+    x0 = np.zeros(3 * H) if x0 is None else x0
+    res = minimize(
+        lambda x: x @ x,
+        x0,
+        jac=lambda x: 2.0 * x,
+        method="SLSQP",
+        constraints=[
+            dict(
+                type="ineq",
+                fun=lambda x: residuals_np(x, inst, gamma, d_safe),
+                jac=lambda x: jacobian_np(x, inst, gamma),
+            )
+        ],
+        options=dict(maxiter=maxiter, ftol=ftol),
+    )
+    return res.x, bool(res.success), int(res.nit)
+
+
+def violation_np(delta, inst, gamma, d_safe):
+    return float(max(0.0, -np.min(residuals_np(delta, inst, gamma, d_safe))))
+
+
+# ----------------------------------------------------------------------------------------
+# The benchmark.
+
+
+def _stack(instances, dtype):
+    import jax.numpy as jnp
+
+    return {
+        key: jnp.asarray(np.stack([inst[key] for inst in instances]), dtype)
+        for key in ("actions", "p0", "centers", "radii")
+    }
+
+
+def _solver(method, gamma, d_safe, dtype):
+    import jax
+    import jax.numpy as jnp
+
+    import jaxsafe
+
+    config = jaxsafe.SafetyConfig(
+        semi_axes=jnp.asarray(SEMI_AXES, dtype),
+        d_safe=jnp.asarray(d_safe, dtype),
+        gamma=jnp.asarray(gamma, dtype),
+    )
+    predictor = jaxsafe.SingleIntegrator(
+        dt=jnp.asarray(0.05, dtype), scale=jnp.asarray(STEP / 0.05, dtype)
+    )
+
+    def one(actions, p0, centers, radii):
+        return jaxsafe.correct(
+            actions, p0, jaxsafe.Spheres(centers, radii), config, predictor, method=method
+        )
+
+    return jax.jit(jax.vmap(one))
+
+
+def _solve_all(fn, instances, dtype):
+    """Runs `fn` on instances grouped by K; returns per-instance numpy results."""
+    out = [None] * len(instances)
+    by_k = {}
+    for i, inst in enumerate(instances):
+        by_k.setdefault(inst["radii"].shape[0], []).append(i)
+    for idx in by_k.values():
+        batch = _stack([instances[i] for i in idx], dtype)
+        res = fn(batch["actions"], batch["p0"], batch["centers"], batch["radii"])
+        res = {f: np.asarray(getattr(res, f)) for f in res._fields}
+        for j, i in enumerate(idx):
+            out[i] = {f: v[j] for f, v in res.items()}
+    return out
+
+
+def _throughput(fn, instances, batch, dtype, min_time=1.0):
+    """Instances per second at `batch`, averaged over K = 1..4 batches (a K each)."""
+    import jax
+
+    rates = []
+    by_k = {}
+    for inst in instances:
+        by_k.setdefault(inst["radii"].shape[0], []).append(inst)
+    for group in by_k.values():
+        reps = [group[i % len(group)] for i in range(batch)]
+        b = _stack(reps, dtype)
+        args = (b["actions"], b["p0"], b["centers"], b["radii"])
+        jax.block_until_ready(fn(*args))  # compile
+        calls, start = 0, time.perf_counter()
+        while True:
+            jax.block_until_ready(fn(*args))
+            calls += 1
+            elapsed = time.perf_counter() - start
+            if elapsed >= min_time / len(by_k) and calls >= 3:
+                break
+        rates.append(batch * calls / elapsed)
+    # Equal numbers of instances per K: the harmonic mean is the rate over the mix.
+    return float(len(rates) / np.sum(1.0 / np.asarray(rates)))
+
+
+def _versions():
+    names = ["jax", "jaxlib", "numpy", "scipy", "jaxopt", "jaxsafe"]
+    out = {}
+    for name in names:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--instances", type=int, default=1000)
+    parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 64, 1024, 8192])
+    parser.add_argument("--methods", nargs="+", default=["sqp", "auglag"])
+    parser.add_argument("--settings", nargs="+", default=list(SETTINGS))
+    parser.add_argument("--dtypes", nargs="+", default=["float32", "float64"])
+    parser.add_argument("--starts", type=int, default=4, help="random SLSQP starts beyond 0")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--min-time", type=float, default=1.0, help="seconds per timing")
+    parser.add_argument("--out", default=None, help="output stem (default: results/..._<backend>)")
+    args = parser.parse_args(argv)
+
+    import jax
+
+    if "float64" in args.dtypes:
+        jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    from tqdm import tqdm
+
+    backend = jax.default_backend()
+    here = os.path.dirname(os.path.abspath(__file__))
+    stem = args.out or os.path.join(here, "results", f"solver_vs_slsqp_{backend}")
+    machine = dict(
+        platform=platform.platform(),
+        processor=platform.processor(),
+        python=sys.version.split()[0],
+        cpu_count=os.cpu_count(),
+        backend=backend,
+        devices=[d.device_kind for d in jax.devices()],
+        note="2-core CPU shared with other engineers' jobs" if backend == "cpu" else "",
+    )
+    report = dict(machine=machine, versions=_versions(), args=vars(args), settings={})
+
+    for setting in args.settings:
+        cfg = SETTINGS[setting]
+        gamma, d_safe = cfg["gamma"], cfg["d_safe"]
+        instances = make_instances(args.instances, setting, args.seed)
+        rng = np.random.default_rng(args.seed + 1)
+        ref, best, ref_time, ref_nit = [], [], 0.0, []
+        for inst in tqdm(instances, desc=f"SLSQP ({setting})"):
+            t0 = time.perf_counter()
+            x, ok, nit = slsqp(inst, gamma, d_safe)
+            ref_time += time.perf_counter() - t0
+            feas = violation_np(x, inst, gamma, d_safe) <= 1e-6
+            ref.append(dict(obj=float(x @ x), solved=ok and feas, nit=nit))
+            ref_nit.append(nit)
+            cands = [float(x @ x)] if feas else []
+            scale = max(np.linalg.norm(x) / np.sqrt(3 * H), 0.1)
+            for _ in range(args.starts):
+                xs, _, _ = slsqp(inst, gamma, d_safe, x0=rng.normal(0.0, scale, 3 * H))
+                if violation_np(xs, inst, gamma, d_safe) <= 1e-6:
+                    cands.append(float(xs @ xs))
+            best.append(min(cands) if cands else np.inf)
+        solved = np.array([r["solved"] for r in ref])
+        ref_obj = np.array([r["obj"] for r in ref])
+        best = np.array(best)
+        entry = dict(
+            slsqp=dict(
+                solved=float(solved.mean()),
+                rate_per_s=len(instances) / ref_time,
+                ms_per_solve=1e3 * ref_time / len(instances),
+                nit_median=float(np.median(ref_nit)),
+            ),
+            methods={},
+        )
+        for method in args.methods:
+            for dtype_name in args.dtypes:
+                dtype = jnp.dtype(dtype_name)
+                fn = _solver(method, gamma, d_safe, dtype)
+                res = _solve_all(fn, instances, dtype)
+                # Feasibility and objective re-evaluated in float64 numpy (independent code).
+                delta = [np.asarray(r["delta"], np.float64).reshape(-1) for r in res]
+                viol = np.array(
+                    [
+                        violation_np(d, i, gamma, d_safe)
+                        for d, i in zip(delta, instances, strict=True)
+                    ]
+                )
+                obj = np.array([d @ d for d in delta])
+                feas_tol = 1e-6 if dtype_name == "float64" else 1e-4
+                safe0 = ref_obj <= 0.0
+                ratio = np.where(
+                    safe0, np.where(obj <= 0.0, 1.0, np.inf), obj / np.maximum(ref_obj, 1e-300)
+                )
+                ratio_best = np.where(
+                    best <= 0.0, np.where(obj <= 0.0, 1.0, np.inf), obj / np.maximum(best, 1e-300)
+                )
+                s = solved
+                row = dict(
+                    feasible_on_solved=float(np.mean(viol[s] <= feas_tol)),
+                    feas_tol_m=feas_tol,
+                    max_violation_m=float(viol.max()),
+                    obj_le_1p01_slsqp=float(np.mean(ratio[s] <= 1.01)),
+                    obj_le_1p02_best=float(np.mean(ratio_best[s & np.isfinite(best)] <= 1.02)),
+                    obj_ratio_median=float(np.median(ratio[s])),
+                    obj_ratio_p99=float(np.quantile(ratio[s], 0.99)),
+                    converged=float(np.mean([r["converged"] for r in res])),
+                    status_counts=np.bincount(
+                        [int(r["status"]) for r in res], minlength=5
+                    ).tolist(),
+                    iterations_median=float(np.median([r["iterations"] for r in res])),
+                    throughput={},
+                )
+                for bs in args.batch_sizes:
+                    rate = _throughput(fn, instances, bs, dtype, args.min_time)
+                    row["throughput"][str(bs)] = dict(
+                        per_s=rate, speedup_vs_slsqp=rate / entry["slsqp"]["rate_per_s"]
+                    )
+                    print(f"{setting} {method} {dtype_name} batch {bs}: {rate:,.0f}/s", flush=True)
+                entry["methods"][f"{method}/{dtype_name}"] = row
+                print(
+                    setting,
+                    method,
+                    dtype_name,
+                    json.dumps({k: v for k, v in row.items() if k != "throughput"}),
+                    flush=True,
+                )
+        report["settings"][setting] = entry
+
+    os.makedirs(os.path.dirname(stem) or ".", exist_ok=True)
+    with open(stem + ".json", "w") as f:
+        json.dump(report, f, indent=2)
+    with open(stem + ".md", "w") as f:
+        f.write(_markdown(report, args.batch_sizes))
+    print(open(stem + ".md").read())
+
+
+def _markdown(report, batch_sizes):
+    m = report["machine"]
+    lines = [
+        f"Machine: {m['platform']}, {m['cpu_count']} CPUs, backend {m['backend']} "
+        f"({', '.join(sorted(set(m['devices'])))}). {m['note']}",
+        f"Versions: {', '.join(f'{k} {v}' for k, v in report['versions'].items())}.",
+        "",
+    ]
+    cols = " | ".join(f"batch {b} /s (x SLSQP)" for b in batch_sizes)
+    lines.append(
+        f"| setting | solver | feasible | obj <= 1.01 SLSQP | obj <= 1.02 best | median ratio "
+        f"| converged | iters | {cols} |"
+    )
+    lines.append("|" + " --- |" * (8 + len(batch_sizes)))
+    for setting, entry in report["settings"].items():
+        s = entry["slsqp"]
+        lines.append(
+            f"| {setting} | SLSQP (analytic Jacobians) | {s['solved']:.1%} solved | - | - | 1 | - "
+            f"| {s['nit_median']:.0f} | {s['rate_per_s']:,.0f}/s one by one "
+            f"({s['ms_per_solve']:.2f} ms)" + " |" * len(batch_sizes)
+        )
+        for name, r in entry["methods"].items():
+            cells = [r["throughput"][str(b)] for b in batch_sizes]
+            tp = " | ".join(f"{c['per_s']:,.0f} ({c['speedup_vs_slsqp']:.1f}x)" for c in cells)
+            lines.append(
+                f"| {setting} | {name} | {r['feasible_on_solved']:.1%} (<= {r['feas_tol_m']:g} m) "
+                f"| {r['obj_le_1p01_slsqp']:.1%} | {r['obj_le_1p02_best']:.1%} "
+                f"| {r['obj_ratio_median']:.4f} | {r['converged']:.1%} "
+                f"| {r['iterations_median']:.0f} | {tp} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,379 @@
+"""The min-norm correction (paper eq. 11): against scipy SLSQP, its statuses, its gradients.
+
+References are independent of the code under test: SLSQP with the analytic Jacobians of
+`benchmarks/solver_vs_slsqp.py` (checked here against jax), hand-built trivial cases, and
+central finite differences of the solver's own output for the derivatives.
+"""
+
+import importlib.util
+import pathlib
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxsafe
+from jaxsafe.solvers import Status
+
+_BENCH = pathlib.Path(__file__).parents[1] / "benchmarks" / "solver_vs_slsqp.py"
+_spec = importlib.util.spec_from_file_location("solver_vs_slsqp", _BENCH)
+ref = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(ref)
+
+METHODS = ["sqp", "auglag"]
+PREDICTOR_ARGS = dict(dt=0.05, scale=ref.STEP / 0.05)
+
+
+def _instances(n, setting="paper", seed=3):
+    return ref.make_instances(n, setting, seed)
+
+
+def _problem(inst, dtype, gamma=0.9, d_safe=0.01):
+    config = jaxsafe.SafetyConfig(
+        semi_axes=jnp.asarray(ref.SEMI_AXES, dtype),
+        d_safe=jnp.asarray(d_safe, dtype),
+        gamma=jnp.asarray(gamma, dtype),
+    )
+    predictor = jaxsafe.SingleIntegrator(
+        dt=jnp.asarray(PREDICTOR_ARGS["dt"], dtype),
+        scale=jnp.asarray(PREDICTOR_ARGS["scale"], dtype),
+    )
+    obstacles = jaxsafe.Spheres(
+        jnp.asarray(inst["centers"], dtype), jnp.asarray(inst["radii"], dtype)
+    )
+    return (
+        jnp.asarray(inst["actions"], dtype),
+        jnp.asarray(inst["p0"], dtype),
+        obstacles,
+        config,
+        predictor,
+    )
+
+
+# One jitted solver per (method, options), shared by every test that uses them.
+_JITTED = {}
+
+
+def _jit(**options):
+    key = tuple(sorted(options.items()))
+    if key not in _JITTED:
+
+        def run(actions, p0, obstacles, config, predictor):
+            return jaxsafe.correct(actions, p0, obstacles, config, predictor, **options)
+
+        _JITTED[key] = jax.jit(run)
+    return _JITTED[key]
+
+
+def test_reference_jacobian_matches_jax(x64):
+    # The benchmark's analytic SLSQP Jacobian is what makes the reference fair: check it.
+    inst = _instances(1)[0]
+    actions, p0, obstacles, config, predictor = _problem(inst, jnp.float64)
+    delta = np.random.default_rng(0).normal(0.0, 0.5, 3 * ref.H)
+
+    def g(d):
+        return jaxsafe.cbf_residuals(
+            actions.at[:, :3].add(d.reshape(ref.H, 3)), p0, obstacles, config, predictor
+        ).reshape(-1)
+
+    np.testing.assert_allclose(ref.residuals_np(delta, inst, 0.9, 0.01), g(delta), atol=1e-14)
+    np.testing.assert_allclose(ref.jacobian_np(delta, inst, 0.9), jax.jacfwd(g)(delta), atol=1e-13)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_matches_slsqp(x64, method):
+    # SLSQP (maxiter 50, ftol 1e-8, the paper's settings) from delta = 0 on fixed instances;
+    # the bars are the issue's: feasible to 1e-6 m, objective <= 1.01 x SLSQP's.
+    solve = _jit(method=method)
+    checked = 0
+    for inst in _instances(6):
+        x, ok, _ = ref.slsqp(inst, 0.9, 0.01)
+        if not (ok and ref.violation_np(x, inst, 0.9, 0.01) <= 1e-6):
+            continue
+        out = solve(*_problem(inst, jnp.float64))
+        delta = np.asarray(out.delta).reshape(-1)
+        assert ref.violation_np(delta, inst, 0.9, 0.01) <= 1e-6
+        assert delta @ delta <= 1.01 * (x @ x) + 1e-12
+        assert int(out.status) in (Status.SUCCESS, Status.MAX_ITERS)
+        checked += 1
+    assert checked >= 5
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_safe_chunk_returns_exactly_zero(method):
+    inst = _instances(1)[0]
+    actions, p0, obstacles, config, predictor = _problem(inst, jnp.float32)
+    far = jaxsafe.Spheres(obstacles.centers + 5.0, obstacles.radii)  # 5 m away: safe
+    out = _jit(method=method)(actions, p0, far, config, predictor)
+    assert np.all(np.asarray(out.delta) == 0.0)
+    assert np.array_equal(np.asarray(out.actions), np.asarray(actions))
+    assert int(out.status) == Status.SUCCESS and bool(out.converged)
+    assert int(out.iterations) == 0 and float(out.max_violation) == 0.0
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_single_step_mode(x64, method):
+    # Only j = 1 is constrained, and B_1 depends on a_0 alone: the other rows stay exactly
+    # unchanged, and the answer matches SLSQP on the single-step problem.
+    inst = _instances(2)[1]
+    actions, p0, obstacles, config, predictor = _problem(inst, jnp.float64)
+    # Make the first step violate: aim a_0 straight at the first obstacle, fast.
+    u = np.asarray(obstacles.centers[0] - p0)
+    actions = actions.at[0, :3].set(jnp.asarray(8.0 * u / np.linalg.norm(u)))
+    out = _jit(method=method, mode="single_step")(actions, p0, obstacles, config, predictor)
+    assert np.all(np.asarray(out.delta[1:]) == 0.0)
+    res = jaxsafe.cbf_residuals(out.actions, p0, obstacles, config, predictor, "single_step")
+    assert float(jnp.min(res)) >= -1e-9
+    assert out.multipliers.shape == (1, obstacles.radii.shape[0])
+
+    from scipy.optimize import minimize
+
+    def g(x):
+        d = jnp.zeros((ref.H, 3)).at[0].set(jnp.asarray(x))
+        return np.asarray(
+            jaxsafe.cbf_residuals(
+                actions.at[:, :3].add(d), p0, obstacles, config, predictor, "single_step"
+            ).reshape(-1)
+        )
+
+    sl = minimize(
+        lambda x: x @ x,
+        np.zeros(3),
+        jac=lambda x: 2 * x,
+        method="SLSQP",
+        constraints=[dict(type="ineq", fun=g)],
+        options=dict(maxiter=100, ftol=1e-12),
+    )
+    assert sl.success
+    obj = float(jnp.sum(out.delta**2))
+    assert obj > 0 and obj <= 1.01 * float(sl.fun) + 1e-12
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_action_bounds(x64, method):
+    # The bound binds (the unbounded correction exceeds it): the corrected chunk respects
+    # |a + delta| <= bound and matches SLSQP with the same bounds.
+    from scipy.optimize import minimize
+
+    inst = _instances(4, "hard")[0]
+    args = _problem(inst, jnp.float64, gamma=0.2)
+    free = _jit(method=method)(*args)
+    bound = 0.9 * float(jnp.max(jnp.abs(free.actions[:, :3])))
+    out = _jit(method=method, action_bound=bound)(*args)
+    assert float(jnp.max(jnp.abs(out.actions[:, :3]))) <= bound * (1 + 1e-12)
+    assert int(out.status) == Status.SUCCESS
+    assert ref.violation_np(np.asarray(out.delta).reshape(-1), inst, 0.2, 0.01) <= 1e-6
+    a = np.asarray(args[0][:, :3]).reshape(-1)
+    lo, hi = -bound - a, bound - a
+    best = np.inf
+    # SLSQP with bounds is fragile here (it can stop with "positive directional derivative"):
+    # the reference is the best successful, feasible run from a few starts in the box.
+    for x0 in [np.zeros(3 * ref.H)] + [
+        np.clip(s, lo, hi) for s in np.random.default_rng(2).normal(0.0, 1.0, (4, 3 * ref.H))
+    ]:
+        sl = minimize(
+            lambda x: x @ x,
+            x0,
+            jac=lambda x: 2 * x,
+            method="SLSQP",
+            bounds=list(zip(lo, hi, strict=True)),
+            constraints=[
+                dict(
+                    type="ineq",
+                    fun=lambda x: ref.residuals_np(x, inst, 0.2, 0.01),
+                    jac=lambda x: ref.jacobian_np(x, inst, 0.2),
+                )
+            ],
+            options=dict(maxiter=200, ftol=1e-10),
+        )
+        if sl.success and ref.violation_np(sl.x, inst, 0.2, 0.01) <= 1e-6:
+            best = min(best, sl.fun)
+    assert np.isfinite(best)
+    assert float(jnp.sum(out.delta**2)) <= 1.01 * best
+    # Non-translational dims are never touched.
+    np.testing.assert_array_equal(np.asarray(out.actions[:, 3:]), np.asarray(args[0][:, 3:]))
+
+
+def test_no_obstacles():
+    inst = _instances(1)[0]
+    actions, p0, _, config, predictor = _problem(inst, jnp.float32)
+    none = jaxsafe.Spheres(np.zeros((0, 3), np.float32), np.zeros(0, np.float32))
+    out = jaxsafe.correct(actions, p0, none, config, predictor)
+    assert np.array_equal(np.asarray(out.actions), np.asarray(actions))
+    assert out.multipliers.shape == (ref.H, 0) and int(out.status) == Status.SUCCESS
+    bounded = jaxsafe.correct(actions, p0, none, config, predictor, action_bound=0.5)
+    np.testing.assert_array_equal(
+        np.asarray(bounded.actions[:, :3]), np.clip(np.asarray(actions[:, :3]), -0.5, 0.5)
+    )
+
+
+def _grad_case():
+    # A chunk heading into two spheres with a non-degenerate active set (checked below).
+    inst = _instances(5)[4]
+    return inst
+
+
+@pytest.mark.parametrize("diff", ["implicit", "unrolled"])
+def test_gradients_match_finite_differences(x64, diff):
+    inst = _grad_case()
+    actions, p0, obstacles, _, predictor = _problem(inst, jnp.float64)
+    weights = jnp.asarray(np.random.default_rng(7).normal(size=actions.shape))
+
+    def loss(actions, gamma, d_safe, centers, radii):
+        config = jaxsafe.SafetyConfig(semi_axes=ref.SEMI_AXES, d_safe=d_safe, gamma=gamma)
+        out = jaxsafe.correct(
+            actions,
+            p0,
+            jaxsafe.Spheres(centers, radii),
+            config,
+            predictor,
+            diff=diff,
+            max_iters=40,
+        )
+        return jnp.sum(weights * out.actions)
+
+    args = (actions, jnp.asarray(0.9), jnp.asarray(0.01), obstacles.centers, obstacles.radii)
+    base = jax.jit(jaxsafe.correct, static_argnames=("max_iters",))(
+        actions,
+        p0,
+        obstacles,
+        jaxsafe.SafetyConfig(semi_axes=ref.SEMI_AXES),
+        predictor,
+        max_iters=40,
+    )
+    assert int(base.status) == Status.SUCCESS and float(jnp.sum(base.delta**2)) > 0
+    grads = jax.jit(jax.grad(loss, argnums=range(5)))(*args)
+    f = jax.jit(loss)
+    eps = 1e-5
+    rng = np.random.default_rng(11)
+    for i, (arg, grad) in enumerate(zip(args, grads, strict=True)):
+        # A random direction per argument: the directional derivative vs a central
+        # difference. FD error ~ eps^2 |f'''| + (KKT residual ~1e-11) / eps: ~1e-6 absolute.
+        v = jnp.asarray(rng.normal(size=np.shape(arg)))
+
+        def shifted(s, i=i, v=v):
+            return [a + s * v if j == i else a for j, a in enumerate(args)]
+
+        fd = (f(*shifted(eps)) - f(*shifted(-eps))) / (2 * eps)
+        ad = jnp.sum(grad * v)
+        np.testing.assert_allclose(ad, fd, rtol=2e-4, atol=2e-6, err_msg=f"argument {i}")
+
+
+def test_compiles_once():
+    instances = _same_k(3, 2)
+    traced = chex.assert_max_traces(n=1)(
+        lambda *a: jaxsafe.correct(*a[:5])  # default options
+    )
+    solve = jax.jit(traced)
+    for inst in instances[:2]:
+        jax.block_until_ready(solve(*_problem(inst, jnp.float32)))
+    # New gamma and d_safe values too: array leaves, so no retrace.
+    args = _problem(instances[2], jnp.float32, gamma=0.5, d_safe=0.02)
+    jax.block_until_ready(solve(*args))
+    chex.clear_trace_counter()
+
+
+def _batch(instances, dtype):
+    k = instances[0]["radii"].shape[0]
+    assert all(i["radii"].shape[0] == k for i in instances)
+    stack = ref._stack(instances, dtype)
+    return stack
+
+
+def _same_k(n, k, setting="paper"):
+    out = [i for i in ref.make_instances(60, setting, 5) if i["radii"].shape[0] == k]
+    return out[:n]
+
+
+@pytest.fixture(scope="module")
+def batched_sqp():
+    config = jaxsafe.SafetyConfig()
+    predictor = jaxsafe.SingleIntegrator(**PREDICTOR_ARGS)
+
+    def one(a, p, c, r):
+        return jaxsafe.correct(a, p, jaxsafe.Spheres(c, r), config, predictor)
+
+    return jax.jit(jax.vmap(one)), jax.jit(one)
+
+
+def test_vmap_equals_per_sample(batched_sqp):
+    batched, single = batched_sqp
+    b = _batch(_same_k(4, 2), jnp.float32)
+    out = batched(b["actions"], b["p0"], b["centers"], b["radii"])
+    for i in range(4):
+        one = single(b["actions"][i], b["p0"][i], b["centers"][i], b["radii"][i])
+        # Batched and unbatched programs may fuse differently: float32 rounding only.
+        np.testing.assert_allclose(out.actions[i], one.actions, rtol=1e-4, atol=1e-5)
+        assert int(out.status[i]) == int(one.status)
+
+
+def test_nonfinite_and_unsafe_start_are_flagged(batched_sqp):
+    batched, _ = batched_sqp
+    insts = _same_k(5, 2)
+    clean = _batch(insts[:4], jnp.float32)
+    # Sample 1 gets a NaN action; sample 2 starts inside obstacle 0 (B_0 < 0).
+    dirty = dict(clean)
+    dirty["actions"] = clean["actions"].at[1, 3, 0].set(jnp.nan)
+    dirty["p0"] = clean["p0"].at[2].set(clean["centers"][2, 0])
+    out = batched(dirty["actions"], dirty["p0"], dirty["centers"], dirty["radii"])
+    # Reference run: the bad samples replaced by a fifth, fine instance.
+    other = _batch([insts[0], insts[4], insts[4], insts[3]], jnp.float32)
+    ref_out = batched(other["actions"], other["p0"], other["centers"], other["radii"])
+    assert int(out.status[1]) == Status.NONFINITE_INPUT and not bool(out.converged[1])
+    assert int(out.status[2]) == Status.START_UNSAFE
+    for field in ("actions", "delta", "multipliers"):
+        assert np.all(np.isfinite(np.asarray(getattr(out, field))))
+    assert float(out.max_violation[1]) == np.inf  # documented: unknown
+    np.testing.assert_array_equal(np.asarray(out.delta[1]), 0.0)
+    for i in (0, 3):  # neighbours are bit-identical
+        for field in out._fields:
+            np.testing.assert_array_equal(
+                np.asarray(getattr(out, field)[i]), np.asarray(getattr(ref_out, field)[i])
+            )
+
+    # Gradients with respect to a shared parameter stay finite despite the NaN sample.
+    def total(gamma):
+        config = jaxsafe.SafetyConfig(gamma=gamma)
+        pred = jaxsafe.SingleIntegrator(**PREDICTOR_ARGS)
+
+        def one(a, p, c, r):
+            return jaxsafe.correct(a, p, jaxsafe.Spheres(c, r), config, pred).actions
+
+        return jnp.sum(
+            jax.vmap(one)(dirty["actions"], dirty["p0"], dirty["centers"], dirty["radii"])
+        )
+
+    assert np.isfinite(float(jax.jit(jax.grad(total))(jnp.float32(0.9))))
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_warm_start_from_solution(x64, method):
+    inst = _instances(3)[1]
+    args = _problem(inst, jnp.float64)
+    first = _jit(method=method)(*args)
+    assert int(first.status) == Status.SUCCESS
+    again = jaxsafe.correct(*args, method=method, init=first)
+    assert int(again.iterations) <= 1
+    np.testing.assert_allclose(again.delta, first.delta, atol=1e-8)
+
+
+def test_validation_names_the_argument():
+    inst = _instances(1)[0]
+    actions, p0, obstacles, config, predictor = _problem(inst, jnp.float32)
+    cases = [
+        (dict(actions=actions[:, :2]), "actions"),
+        (dict(p0=p0[:2]), "p0"),
+        (dict(max_iters=0), "max_iters"),
+        (dict(method="newton"), "method"),
+        (dict(mode="sideways"), "mode"),
+        (dict(action_bound=-1.0), "action_bound"),
+        (dict(diff="magic"), "diff"),
+    ]
+    for change, name in cases:
+        call = dict(actions=actions, p0=p0, obstacles=obstacles, config=config, predictor=predictor)
+        options = {k: v for k, v in change.items() if k not in call}
+        call.update({k: v for k, v in change.items() if k in call})
+        with pytest.raises(ValueError, match=name):
+            jaxsafe.correct(**call, **options)
