@@ -8,8 +8,8 @@ p_0 outside every margin (B_0 > 0). Two settings:
   hard   gamma 0.2 (a much tighter chain), speeds 1.5-3 units, obstacles closer
 Reference: SLSQP with analytic Jacobians (the authors' settings: maxiter 50, ftol 1e-8) from
 delta = 0, and the best of that and 4 random starts ("best-of-starts").
-Throughput: jit(vmap(correct)) at each batch size, instances grouped by K (a batch has one
-K, as a scene does), against SLSQP's one-by-one rate on the same machine.
+Throughput: jit(vmap(correct)) at each batch size, every instance padded to K = 4 (dummy
+obstacles 100 m away), against SLSQP's one-by-one rate on the same machine (BLAS threads 1).
 
 Run from the repository root:
   python benchmarks/solver_vs_slsqp.py                       # CPU: writes *_cpu.json/.md
@@ -142,16 +142,29 @@ def violation_np(delta, inst, gamma, d_safe):
 # The benchmark.
 
 
+K_MAX = 4
+
+
 def _stack(instances, dtype):
+    """Stacks instances, padding every one to K_MAX obstacles with dummies 100 m away (their
+    constraints are never active, so the solution is unchanged; the solver does the K = 4
+    work for every instance, a conservative measure of its throughput)."""
     import jax.numpy as jnp
 
-    return {
-        key: jnp.asarray(np.stack([inst[key] for inst in instances]), dtype)
-        for key in ("actions", "p0", "centers", "radii")
-    }
+    out = {key: [] for key in ("actions", "p0", "centers", "radii")}
+    for inst in instances:
+        k = inst["radii"].shape[0]
+        pad = K_MAX - k
+        out["actions"].append(inst["actions"])
+        out["p0"].append(inst["p0"])
+        out["centers"].append(
+            np.concatenate([inst["centers"], inst["p0"] + np.full((pad, 3), 100.0)])
+        )
+        out["radii"].append(np.concatenate([inst["radii"], np.full(pad, 0.01)]))
+    return {key: jnp.asarray(np.stack(v), dtype) for key, v in out.items()}
 
 
-def _solver(method, gamma, d_safe, dtype):
+def _solver(method, gamma, d_safe, dtype, max_iters=None):
     import jax
     import jax.numpy as jnp
 
@@ -168,50 +181,42 @@ def _solver(method, gamma, d_safe, dtype):
 
     def one(actions, p0, centers, radii):
         return jaxsafe.correct(
-            actions, p0, jaxsafe.Spheres(centers, radii), config, predictor, method=method
+            actions,
+            p0,
+            jaxsafe.Spheres(centers, radii),
+            config,
+            predictor,
+            method=method,
+            max_iters=max_iters,
         )
 
     return jax.jit(jax.vmap(one))
 
 
 def _solve_all(fn, instances, dtype):
-    """Runs `fn` on instances grouped by K; returns per-instance numpy results."""
-    out = [None] * len(instances)
-    by_k = {}
-    for i, inst in enumerate(instances):
-        by_k.setdefault(inst["radii"].shape[0], []).append(i)
-    for idx in by_k.values():
-        batch = _stack([instances[i] for i in idx], dtype)
-        res = fn(batch["actions"], batch["p0"], batch["centers"], batch["radii"])
-        res = {f: np.asarray(getattr(res, f)) for f in res._fields}
-        for j, i in enumerate(idx):
-            out[i] = {f: v[j] for f, v in res.items()}
-    return out
+    """Runs `fn` on all instances as one batch; returns per-instance numpy results."""
+    batch = _stack(instances, dtype)
+    res = fn(batch["actions"], batch["p0"], batch["centers"], batch["radii"])
+    res = {f: np.asarray(getattr(res, f)) for f in res._fields}
+    return [{f: v[i] for f, v in res.items()} for i in range(len(instances))]
 
 
 def _throughput(fn, instances, batch, dtype, min_time=1.0):
-    """Instances per second at `batch`, averaged over K = 1..4 batches (a K each)."""
+    """Instances per second at `batch` (instances tiled to fill it), excluding compilation."""
     import jax
 
-    rates = []
-    by_k = {}
-    for inst in instances:
-        by_k.setdefault(inst["radii"].shape[0], []).append(inst)
-    for group in by_k.values():
-        reps = [group[i % len(group)] for i in range(batch)]
-        b = _stack(reps, dtype)
-        args = (b["actions"], b["p0"], b["centers"], b["radii"])
-        jax.block_until_ready(fn(*args))  # compile
-        calls, start = 0, time.perf_counter()
-        while True:
-            jax.block_until_ready(fn(*args))
-            calls += 1
-            elapsed = time.perf_counter() - start
-            if elapsed >= min_time / len(by_k) and calls >= 3:
-                break
-        rates.append(batch * calls / elapsed)
-    # Equal numbers of instances per K: the harmonic mean is the rate over the mix.
-    return float(len(rates) / np.sum(1.0 / np.asarray(rates)))
+    reps = [instances[i % len(instances)] for i in range(batch)]
+    b = _stack(reps, dtype)
+    args = (b["actions"], b["p0"], b["centers"], b["radii"])
+    jax.block_until_ready(fn(*args))  # compile
+    calls, start = 0, time.perf_counter()
+    while True:
+        jax.block_until_ready(fn(*args))
+        calls += 1
+        elapsed = time.perf_counter() - start
+        if elapsed >= min_time and calls >= 2:
+            break
+    return batch * calls / elapsed
 
 
 def _versions():
@@ -231,7 +236,11 @@ def main(argv=None):
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 64, 1024, 8192])
     parser.add_argument("--methods", nargs="+", default=["sqp", "auglag"])
     parser.add_argument("--settings", nargs="+", default=list(SETTINGS))
+    parser.add_argument(
+        "--throughput-settings", nargs="+", default=["paper"], help="settings timed"
+    )
     parser.add_argument("--dtypes", nargs="+", default=["float32", "float64"])
+    parser.add_argument("--max-iters", type=int, default=None, help="default: the library's")
     parser.add_argument("--starts", type=int, default=4, help="random SLSQP starts beyond 0")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--min-time", type=float, default=1.0, help="seconds per timing")
@@ -294,7 +303,7 @@ def main(argv=None):
         for method in args.methods:
             for dtype_name in args.dtypes:
                 dtype = jnp.dtype(dtype_name)
-                fn = _solver(method, gamma, d_safe, dtype)
+                fn = _solver(method, gamma, d_safe, dtype, args.max_iters)
                 res = _solve_all(fn, instances, dtype)
                 # Feasibility and objective re-evaluated in float64 numpy (independent code).
                 delta = [np.asarray(r["delta"], np.float64).reshape(-1) for r in res]
@@ -329,7 +338,7 @@ def main(argv=None):
                     iterations_median=float(np.median([r["iterations"] for r in res])),
                     throughput={},
                 )
-                for bs in args.batch_sizes:
+                for bs in args.batch_sizes if setting in args.throughput_settings else []:
                     rate = _throughput(fn, instances, bs, dtype, args.min_time)
                     row["throughput"][str(bs)] = dict(
                         per_s=rate, speedup_vs_slsqp=rate / entry["slsqp"]["rate_per_s"]
@@ -375,8 +384,10 @@ def _markdown(report, batch_sizes):
             f"({s['ms_per_solve']:.2f} ms)" + " |" * len(batch_sizes)
         )
         for name, r in entry["methods"].items():
-            cells = [r["throughput"][str(b)] for b in batch_sizes]
-            tp = " | ".join(f"{c['per_s']:,.0f} ({c['speedup_vs_slsqp']:.1f}x)" for c in cells)
+            cells = [r["throughput"].get(str(b)) for b in batch_sizes]
+            tp = " | ".join(
+                f"{c['per_s']:,.0f} ({c['speedup_vs_slsqp']:.1f}x)" if c else "-" for c in cells
+            )
             lines.append(
                 f"| {setting} | {name} | {r['feasible_on_solved']:.1%} (<= {r['feas_tol_m']:g} m) "
                 f"| {r['obj_le_1p01_slsqp']:.1%} | {r['obj_le_1p02_best']:.1%} "

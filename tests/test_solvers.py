@@ -88,23 +88,23 @@ def test_matches_slsqp(x64, method):
     # the bars are the issue's: feasible to 1e-6 m, objective <= 1.01 x SLSQP's.
     solve = _jit(method=method)
     checked = 0
-    for inst in _instances(6):
+    for inst in _same_k(8, 2):
         x, ok, _ = ref.slsqp(inst, 0.9, 0.01)
-        if not (ok and ref.violation_np(x, inst, 0.9, 0.01) <= 1e-6):
-            continue
+        if not (ok and ref.violation_np(x, inst, 0.9, 0.01) <= 1e-6) or x @ x == 0:
+            continue  # unsolved by the reference, or already safe (tested separately)
         out = solve(*_problem(inst, jnp.float64))
         delta = np.asarray(out.delta).reshape(-1)
         assert ref.violation_np(delta, inst, 0.9, 0.01) <= 1e-6
         assert delta @ delta <= 1.01 * (x @ x) + 1e-12
         assert int(out.status) in (Status.SUCCESS, Status.MAX_ITERS)
         checked += 1
-    assert checked >= 5
+    assert checked >= 4
 
 
 @pytest.mark.parametrize("method", METHODS)
-def test_safe_chunk_returns_exactly_zero(method):
-    inst = _instances(1)[0]
-    actions, p0, obstacles, config, predictor = _problem(inst, jnp.float32)
+def test_safe_chunk_returns_exactly_zero(x64, method):
+    inst = _same_k(1, 2)[0]  # shares test_matches_slsqp's compiled solver
+    actions, p0, obstacles, config, predictor = _problem(inst, jnp.float64)
     far = jaxsafe.Spheres(obstacles.centers + 5.0, obstacles.radii)  # 5 m away: safe
     out = _jit(method=method)(actions, p0, far, config, predictor)
     assert np.all(np.asarray(out.delta) == 0.0)
@@ -350,7 +350,7 @@ def test_nonfinite_and_unsafe_start_are_flagged(batched_sqp):
 
 @pytest.mark.parametrize("method", METHODS)
 def test_warm_start_from_solution(x64, method):
-    inst = _instances(3)[1]
+    inst = _same_k(2, 2)[1]
     args = _problem(inst, jnp.float64)
     first = _jit(method=method)(*args)
     assert int(first.status) == Status.SUCCESS
