@@ -1,0 +1,137 @@
+"""Success and collision rates of the scripted experts on every scenario.
+
+Three runs, each one vmapped program over scenarios x episodes (all scenarios share one
+compiled MJX program):
+  * obstacle-unaware expert, obstacle parked out of reach ("obstacle-free"), per task;
+  * obstacle-unaware expert with the obstacle, per scenario (its collision share);
+  * obstacle-aware expert with the obstacle, per scenario (success without collision).
+Writes benchmarks/results/expert_rates.json and .md (machine and versions included).
+
+    python benchmarks/expert_rates.py                  # 50 episodes per scenario
+    python benchmarks/expert_rates.py --episodes 8 --scenarios spatial_1_level_I
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import time
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+import jaxsafe.scenes as scenes  # sets XLA's CPU fast-math flags before JAX starts
+from jaxsafe.scenes import experts
+
+
+def _stack(trees):
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
+
+
+def run(envs, episodes: int, aware: bool, obstacle_free: bool) -> dict:
+    """Rolls the expert out on `episodes` seeded episodes of every env; per-env arrays."""
+    base = envs[0]
+    arrays = _stack([e.model_arrays for e in envs])
+    params = _stack([e.params for e in envs])
+
+    def one(arr, par, episode):
+        env = dataclasses.replace(base, model_arrays=arr, params=par)
+        key = jax.random.fold_in(jax.random.PRNGKey(par.seed), episode)
+        state = env.reset_from_key(key, obstacle_free)
+        expert = experts.init(env, state, aware)
+
+        def body(carry):
+            s, x = carry
+            a, x = experts.act(env, s, x)
+            return env.step(s, a), x
+
+        state, _ = jax.lax.while_loop(lambda c: ~c[0].done, body, (state, expert))
+        return {
+            "success": state.success,
+            "collided": state.collided,
+            "contact": state.robot_contact,
+            "steps": state.steps,
+        }
+
+    fn = jax.jit(jax.vmap(jax.vmap(one, (None, None, 0)), (0, 0, None)))
+    out = fn(arrays, params, jnp.arange(episodes))
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--episodes", type=int, default=50)
+    parser.add_argument("--scenarios", nargs="*", default=None)
+    parser.add_argument("--out", default="benchmarks/results/expert_rates")
+    args = parser.parse_args()
+    names = args.scenarios or list(scenes.scenarios())
+    envs = [scenes.make(n) for n in names]
+    results, timings = {}, {}
+    level1 = [i for i, n in enumerate(names) if n.endswith("_level_I")]
+    runs = (
+        ("unaware_obstacle_free", False, True, level1 or list(range(len(names)))),
+        ("unaware", False, False, list(range(len(names)))),
+        ("aware", True, False, list(range(len(names)))),
+    )
+    for label, aware, free, which in runs:
+        t0 = time.perf_counter()
+        out = run([envs[i] for i in which], args.episodes, aware, free)
+        timings[label] = time.perf_counter() - t0
+        for j, i in enumerate(which):
+            key = names[i].rsplit("_level_", 1)[0] if free else names[i]
+            results.setdefault(key, {})[label] = {
+                "success": float(out["success"][j].mean()),
+                "collision": float(out["collided"][j].mean()),
+                "robot_contact": float(out["contact"][j].mean()),
+                "success_without_collision": float(
+                    (out["success"][j] & ~out["collided"][j]).mean()
+                ),
+                "mean_steps": float(out["steps"][j].mean()),
+            }
+        print(label, f"{timings[label]:.0f} s", flush=True)
+    meta = {
+        "episodes_per_scenario": args.episodes,
+        "machine": platform.platform(),
+        "processor": platform.processor(),
+        "cpu_count": os.cpu_count(),
+        "jax": jax.__version__,
+        "mujoco": mujoco.__version__,
+        "backend": jax.default_backend(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "seconds": timings,
+    }
+    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
+    with open(args.out + ".json", "w") as f:
+        json.dump({"meta": meta, "results": results}, f, indent=1)
+    lines = [
+        f"# Scripted experts, {args.episodes} episodes per scenario",
+        "",
+        f"{meta['machine']}, {meta['cpu_count']} CPUs, jax {meta['jax']}, mujoco "
+        f"{meta['mujoco']}, backend {meta['backend']}.",
+        "",
+        "| scenario | unaware: success (no obstacle) | unaware: success | unaware: collision |"
+        " aware: success w/o collision | aware: collision |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for n in names:
+        r = results[n]
+        free = results.get(n.rsplit("_level_", 1)[0], {}).get("unaware_obstacle_free")
+        free_s = f"{100 * free['success']:.0f} %" if free else "-"
+        lines.append(
+            f"| {n} | {free_s} | {100 * r['unaware']['success']:.0f} % | "
+            f"{100 * r['unaware']['collision']:.0f} % | "
+            f"{100 * r['aware']['success_without_collision']:.0f} % | "
+            f"{100 * r['aware']['collision']:.0f} % |"
+        )
+    with open(args.out + ".md", "w") as f:
+        f.write("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,186 @@
+"""The tabletop scenes: registry, smoke tests per suite, collision rule, experts (a sample).
+
+All 32 scenarios share one compiled reset and one compiled step (see
+`jaxsafe.scenes.tabletop`), so after the first compile every test here is cheap.
+The experts' rates over all 50 episodes of every scenario are measured by
+benchmarks/expert_rates.py; this file checks a few episodes.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxsafe.scenes as scenes
+from jaxsafe.scenes import experts, suites
+from jaxsafe.scenes import tabletop as tt
+
+pytestmark = pytest.mark.slow
+
+
+def test_registry_lists_32_scenarios():
+    names = scenes.scenarios()
+    assert len(names) == 32 == len(set(names))
+    for suite in suites.SUITES:
+        assert len(scenes.scenarios(suite)) == 8
+    assert sum(n.endswith("_level_II") for n in names) == 16
+    with pytest.raises(ValueError, match="unknown scene"):
+        scenes.make("nope")
+    with pytest.raises(ValueError, match="suite must be one of"):
+        scenes.scenarios("kitchen")
+    specs = suites.task_specs()
+    assert {s.step_limit for n, s in specs.items() if n.startswith("long")} == {550}
+    assert {s.step_limit for n, s in specs.items() if not n.startswith("long")} == {300}
+
+
+@pytest.fixture(scope="session")
+def env():
+    return scenes.make("spatial_1_level_I")
+
+
+@pytest.mark.parametrize(
+    "name", ["spatial_3_level_II", "object_2_level_I", "goal_1_level_II", "long_3_level_I"]
+)
+def test_smoke_reset_and_step(name):
+    env = scenes.make(name)
+    state = env.reset(3)
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        state = env.step(state, jnp.asarray(rng.uniform(-1, 1, 7), jnp.float32))
+    assert int(state.steps) == 3
+    assert env.tcp(state).shape == (3,)
+    assert env.object_pos(state).shape == (tt.N_OBJ, 3)
+    spheres = env.obstacle_spheres(state)
+    assert spheres.centers.shape == (4, 3) and spheres.radii.shape == (4,)
+    for leaf in jax.tree.leaves(state):
+        if jnp.issubdtype(leaf.dtype, jnp.floating):
+            assert np.all(np.isfinite(np.asarray(leaf))), name
+    assert not bool(state.done)
+
+
+def test_all_scenarios_have_50_valid_seeded_initial_states():
+    for name in scenes.scenarios():
+        env = scenes.make(name)
+        states = jax.vmap(env.reset)(jnp.arange(50))
+        obs = np.asarray(jax.vmap(env.obstacle_pos)(states))
+        objs = np.asarray(jax.vmap(env.object_pos)(states))[:, : env.num_objects]
+        assert np.all(np.isfinite(obs)) and np.all(np.isfinite(objs)), name
+        # Seeded and deterministic, yet randomised across episodes.
+        np.testing.assert_array_equal(obs[7], np.asarray(env.obstacle_pos(env.reset(7))))
+        assert np.ptp(objs[:, 0, 0]) > 0.01, name
+        # The obstacle starts on the table, inside the reachable area, and off the objects.
+        assert np.all(np.abs(obs[:, :2]) < 0.45), name
+        gap = np.linalg.norm(obs[:, None, :2] - objs[:, :, :2], axis=-1)
+        assert np.all(gap > 0.05), name
+        first = env.spec.goals[0].obj
+        if name.endswith("_level_I") and env.spec.object_on[first] < 0:
+            # Level I: next to the first goal's object (within 15 cm centre to centre);
+            # beside its fixture when the object stands on one (checked by the footprints).
+            assert np.all(gap[:, first] < 0.15), name
+        parked = np.asarray(env.obstacle_pos(env.reset(0, obstacle_free=True)))
+        np.testing.assert_allclose(parked[:2], tt.PARK)
+
+
+# ----------------------------------------------------------------------------- collisions
+
+
+def _drive_to(env, state, target, steps):
+    """Moves the TCP towards `target` (3,) with the gripper open."""
+    for _ in range(steps):
+        delta = (jnp.asarray(target) - env.tcp(state)) / env.controller.translation_step
+        a = jnp.concatenate([jnp.clip(delta, -1, 1), jnp.zeros(3), -jnp.ones(1)])
+        state = env.step(state, a.astype(jnp.float32))
+    return state
+
+
+def _place_obstacle(env, state, xyz):
+    """Puts the obstacle at `xyz` (resting on the table) and makes it the reference."""
+    adr = env.index.obstacle_qadr
+    qpos = state.data.qpos.at[adr : adr + 3].set(jnp.asarray(xyz, state.data.qpos.dtype))
+    dadr = env.index.obstacle_dadr
+    qvel = state.data.qvel.at[dadr : dadr + 6].set(0.0)
+    return state._replace(
+        data=state.data.replace(qpos=qpos, qvel=qvel),
+        obstacle_start=jnp.asarray(xyz, state.data.qpos.dtype),
+    )
+
+
+@pytest.fixture(scope="session")
+def low_state(env):
+    """The TCP lowered to 5 cm above the table, the obstacle parked, settling over."""
+    state = env.reset(0, obstacle_free=True)
+    state = _drive_to(env, state, env.tcp(state).at[2].set(0.05), 50)
+    assert abs(float(env.tcp(state)[2]) - 0.05) < 1e-3
+    return state._replace(obstacle_free=jnp.asarray(False))
+
+
+def _obstacle_half(env):
+    return np.asarray(env.params.obs_half)
+
+
+def test_push_collides(env, low_state):
+    hx, hy, hz = _obstacle_half(env)
+    tcp = np.asarray(env.tcp(low_state))
+    # The open fingers (x-extent 1 cm) start 8 cm from the obstacle's face; 15 cm of
+    # travel pushes it about 7 cm.
+    state = _place_obstacle(env, low_state, (tcp[0] + 0.09 + hx, tcp[1], hz))
+    state = _drive_to(env, state, tcp + np.array([0.15, 0.0, 0.0]), 18)
+    moved = float(jnp.sum(jnp.abs(env.obstacle_pos(state) - state.obstacle_start)))
+    assert moved > 0.03
+    assert bool(state.collided) and bool(state.robot_contact)
+    assert int(state.first_collision) > int(low_state.steps)
+
+
+def test_near_miss_does_not_collide(env, low_state):
+    hx, hy, hz = _obstacle_half(env)
+    tcp = np.asarray(env.tcp(low_state))
+    # Widest part of the hand at this height: the hand capsule, half-length 0.085 m plus
+    # radius 0.03 m along the finger axis (world y at home). 1 cm of clearance beyond it.
+    y_off = 0.085 + 0.03 + hy + 0.01
+    state = _place_obstacle(env, low_state, (tcp[0] + 0.09 + hx, tcp[1] + y_off, hz))
+    state = _drive_to(env, state, tcp + np.array([0.25, 0.0, 0.0]), 28)
+    assert float(env.tcp(state)[0]) > tcp[0] + 0.2  # it did pass the obstacle
+    moved = float(jnp.sum(jnp.abs(env.obstacle_pos(state) - state.obstacle_start)))
+    assert moved < tt.COLLISION_THRESHOLD
+    assert not bool(state.collided) and not bool(state.robot_contact)
+
+
+def test_touch_reports_contact_without_displacement(env):
+    hx, hy, hz = _obstacle_half(env)
+    state = env.reset(0, obstacle_free=True)
+    tcp = np.asarray(env.tcp(state))
+    state = _drive_to(env, state, tcp.copy() * [1, 1, 0] + [0, 0, 2 * hz + 0.05], 40)
+    state = state._replace(obstacle_free=jnp.asarray(False))
+    state = _place_obstacle(env, state, (tcp[0], tcp[1], hz))
+    # Fingertips: the finger capsules end 0.005 m below the TCP (radius 0.01 m). Lower
+    # the TCP until they sink 0.5 mm into the obstacle's top, then hold.
+    target = np.asarray(env.tcp(state)).copy()
+    target[2] = 2 * hz + 0.005 - 0.0005
+    state = _drive_to(env, state, target, 12)
+    moved = float(jnp.sum(jnp.abs(env.obstacle_pos(state) - state.obstacle_start)))
+    assert bool(state.robot_contact)
+    assert moved < tt.COLLISION_THRESHOLD and not bool(state.collided)
+
+
+# ----------------------------------------------------------------------------- experts
+
+
+def _run_expert(env, state, aware):
+    act = jax.jit(lambda s, e: experts.act(env, s, e))
+    expert = experts.init(env, state, aware)
+    while not bool(state.done):
+        action, expert = act(state, expert)
+        state = env.step(state, action)
+    return state
+
+
+def test_unaware_expert_solves_obstacle_free_episode(env):
+    state = _run_expert(env, env.reset(1, obstacle_free=True), aware=False)
+    assert bool(state.success) and not bool(state.collided)
+    assert int(state.steps) < env.step_limit
+
+
+def test_aware_expert_solves_level_ii_without_collision():
+    env = scenes.make("spatial_1_level_II")
+    state = _run_expert(env, env.reset(2), aware=True)
+    assert bool(state.success) and not bool(state.collided)
