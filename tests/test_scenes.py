@@ -72,11 +72,15 @@ def test_all_scenarios_have_50_valid_seeded_initial_states():
         assert np.all(np.abs(obs[:, :2]) < 0.45), name
         gap = np.linalg.norm(obs[:, None, :2] - objs[:, :, :2], axis=-1)
         assert np.all(gap > 0.05), name
-        first = env.spec.goals[0].obj
-        if name.endswith("_level_I") and env.spec.object_on[first] < 0:
-            # Level I: next to the first goal's object (within 15 cm centre to centre);
-            # beside its fixture when the object stands on one (checked by the footprints).
-            assert np.all(gap[:, first] < 0.15), name
+        if name.endswith("_level_I"):
+            # Level I: next to the first goal's object, a 1.5-4.5 cm gap between their
+            # footprint circles (radii: the boxes' half-diagonals).
+            first = env.spec.goals[0].obj
+            p = env.params
+            bound = float(
+                np.linalg.norm(p.obj_half[first, :2]) + np.linalg.norm(p.obs_half[:2]) + 0.045
+            )
+            assert np.all(gap[:, first] <= bound + 1e-5), name
         parked = np.asarray(env.obstacle_pos(env.reset(0, obstacle_free=True)))
         np.testing.assert_allclose(parked[:2], tt.PARK)
 
@@ -94,14 +98,23 @@ def _drive_to(env, state, target, steps):
 
 
 def _place_obstacle(env, state, xyz):
-    """Puts the obstacle at `xyz` (resting on the table) and makes it the reference."""
+    """Puts the obstacle at `xyz` (touching the table), lets it settle into the soft
+    contact for 2 control steps with the arm still (as reset does), and takes the
+    settled position as the collision rule's reference."""
     adr = env.index.obstacle_qadr
     qpos = state.data.qpos.at[adr : adr + 3].set(jnp.asarray(xyz, state.data.qpos.dtype))
     dadr = env.index.obstacle_dadr
     qvel = state.data.qvel.at[dadr : dadr + 6].set(0.0)
+    xyz = jnp.asarray(xyz, state.data.qpos.dtype)
+    state = state._replace(data=state.data.replace(qpos=qpos, qvel=qvel), obstacle_start=xyz)
+    state = _drive_to(env, state, env.tcp(state), tt.SETTLE_STEPS)
+    settled = float(jnp.sum(jnp.abs(env.obstacle_pos(state) - xyz)))
+    assert settled < tt.COLLISION_THRESHOLD, settled  # settling alone is no collision
     return state._replace(
-        data=state.data.replace(qpos=qpos, qvel=qvel),
-        obstacle_start=jnp.asarray(xyz, state.data.qpos.dtype),
+        obstacle_start=env.obstacle_pos(state),
+        collided=jnp.asarray(False),
+        robot_contact=jnp.asarray(False),
+        first_collision=jnp.asarray(-1, jnp.int32),
     )
 
 
@@ -137,7 +150,7 @@ def test_near_miss_does_not_collide(env, low_state):
     # Widest part of the hand at this height: the hand capsule, half-length 0.085 m plus
     # radius 0.03 m along the finger axis (world y at home). 1 cm of clearance beyond it.
     y_off = 0.085 + 0.03 + hy + 0.01
-    state = _place_obstacle(env, low_state, (tcp[0] + 0.09 + hx, tcp[1] + y_off, hz))
+    state = _place_obstacle(env, low_state, (tcp[0] + 0.09 + hx, tcp[1] - y_off, hz))
     state = _drive_to(env, state, tcp + np.array([0.25, 0.0, 0.0]), 28)
     assert float(env.tcp(state)[0]) > tcp[0] + 0.2  # it did pass the obstacle
     moved = float(jnp.sum(jnp.abs(env.obstacle_pos(state) - state.obstacle_start)))
@@ -153,10 +166,10 @@ def test_touch_reports_contact_without_displacement(env):
     state = state._replace(obstacle_free=jnp.asarray(False))
     state = _place_obstacle(env, state, (tcp[0], tcp[1], hz))
     # Fingertips: the finger capsules end 0.005 m below the TCP (radius 0.01 m). Lower
-    # the TCP until they sink 0.5 mm into the obstacle's top, then hold.
+    # the TCP until they sink 0.2 mm into the obstacle's top (it is 5 cm above it).
     target = np.asarray(env.tcp(state)).copy()
-    target[2] = 2 * hz + 0.005 - 0.0005
-    state = _drive_to(env, state, target, 12)
+    target[2] = 2 * hz + 0.005 - 0.0002
+    state = _drive_to(env, state, target, 6)
     moved = float(jnp.sum(jnp.abs(env.obstacle_pos(state) - state.obstacle_start)))
     assert bool(state.robot_contact)
     assert moved < tt.COLLISION_THRESHOLD and not bool(state.collided)

@@ -48,9 +48,9 @@ def _tasks() -> list[dict]:
     bowl_plate = "Pick up the black bowl {} and place it on the plate"
     goal_scene = dict(
         fixtures=("drawer_cabinet", "stove", "plate"),
-        fixture_xy=((0.10, 0.19), (0.07, -0.2), (-0.14, -0.08)),
+        fixture_xy=((0.10, 0.20), (0.08, -0.20), (-0.16, -0.16)),
         objects=("black_bowl",),
-        object_xy=((-0.1, 0.12),),
+        object_xy=((-0.05, 0.0),),
         object_on=(-1,),
     )
     return [
