@@ -10,6 +10,7 @@ from jaxsafe.geometry import (
     approx_ellipsoid_sphere_distance,
     ellipsoid_sphere_distance,
 )
+from jaxsafe.sampler import Sample, sample
 from jaxsafe.solvers import Correction, Status, correct
 
 __version__ = "0.1.0"
@@ -27,4 +28,6 @@ __all__ = [
     "correct",
     "Correction",
     "Status",
+    "sample",
+    "Sample",
 ]

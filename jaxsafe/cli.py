@@ -1,10 +1,20 @@
-"""The `jaxsafe` command line: `jaxsafe demo` and friends."""
+"""The `jaxsafe` command line.
+
+jaxsafe demo      the paper's Figure 1 on the point robot: 100 episodes per method,
+                  a results table and the path-distribution figure (PNG)
+jaxsafe barrier   the barrier chain of one chunk heading into an obstacle, step by step
+"""
 
 from __future__ import annotations
 
 import argparse
 import sys
+import time
 from collections.abc import Sequence
+from pathlib import Path
+
+DEMO_METHODS = ("none", "single_step", "posthoc_trajectory", "trajectory")
+FIGURE_METHODS = ("none", "single_step", "trajectory")
 
 
 def _barrier_example() -> None:
@@ -19,18 +29,87 @@ def _barrier_example() -> None:
     res = jaxsafe.cbf_residuals(chunk, jnp.zeros(3), obstacles, config, predictor)
     positions = predictor(chunk, jnp.zeros(3))
     barriers = jaxsafe.barrier_values(positions, obstacles, config)
-    print("step   x (m)   B_j (m)   B_j - (1-gamma) B_{j-1}")
+    fixed = jaxsafe.correct(chunk, jnp.zeros(3), obstacles, config, predictor)
+    res_fixed = jaxsafe.cbf_residuals(fixed.actions, jnp.zeros(3), obstacles, config, predictor)
+    print("step   x (m)   B_j (m)   B_j - (1-gamma) B_{j-1}   after correction")
     for j in range(positions.shape[0]):
         r = "" if j == 0 else f"{float(res[j - 1, 0]):+.4f}"
-        print(f"{j:4d}  {float(positions[j, 0]):6.3f}  {float(barriers[j, 0]):+.4f}   {r}")
+        rf = "" if j == 0 else f"{float(res_fixed[j - 1, 0]):+.4f}"
+        x, b = float(positions[j, 0]), float(barriers[j, 0])
+        print(f"{j:4d}  {x:6.3f}  {b:+.4f}   {r:>22}   {rf:>12}")
+    print(
+        f"correction ||delta|| = {float(jnp.linalg.norm(fixed.delta)):.4f} (action units), "
+        f"status {jaxsafe.Status(int(fixed.status)).name}"
+    )
+
+
+def _demo(args) -> None:
+    import jax
+
+    from jaxsafe.scenes import point_robot as pr
+
+    scene = pr.PointRobotScene()
+    key = jax.random.key(args.seed)
+    results, rows = {}, []
+    print(
+        f"Point robot past a {2 * scene.box_half_extents[0]:.2f} x "
+        f"{2 * scene.box_half_extents[1]:.2f} m box: {args.episodes} episodes per method, "
+        f"gamma {args.gamma}, d_safe {args.d_safe} m"
+    )
+    try:
+        from tqdm.auto import tqdm
+    except ImportError:  # tqdm is a dependency; a bare environment still gets the table
+
+        def tqdm(x, **_):
+            return x
+
+    for method in tqdm(DEMO_METHODS, desc="methods", unit="method"):
+        start = time.perf_counter()
+        ep = pr.run_episodes(
+            key,
+            scene,
+            method,
+            num_episodes=args.episodes,
+            gamma=args.gamma,
+            d_safe=args.d_safe,
+            solver_options=pr.DEMO_SOLVER_OPTIONS,
+        )
+        jax.block_until_ready(ep.paths)
+        results[method] = ep
+        rows.append((method, pr.summarize(ep), time.perf_counter() - start))
+
+    print()
+    print("| method | collisions | deadlocks | success | mean steps | path length (m) | time (s) |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for method, s, seconds in rows:
+        print(
+            f"| {method} | {100 * s['collision_rate']:.0f} % | {100 * s['deadlock_rate']:.0f} % | "
+            f"{100 * s['success_rate']:.0f} % | {s['mean_steps']:.1f} | "
+            f"{s['mean_path_length_m']:.3f} | {seconds:.1f} |"
+        )
+    out = Path(args.out).resolve()
+    pr.plot_paths({m: results[m] for m in FIGURE_METHODS}, scene, out)
+    print(f"\nFigure written to {out}")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="jaxsafe", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="jaxsafe", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     sub = parser.add_subparsers(dest="command", required=True)
-    sub.add_parser("demo", help="run the built-in demo and print its results")
+    demo = sub.add_parser("demo", help="the paper's Figure 1 on the point robot")
+    demo.add_argument("--episodes", type=int, default=100, help="episodes per method")
+    demo.add_argument("--gamma", type=float, default=0.9)
+    demo.add_argument("--d-safe", type=float, default=0.01, help="metres")
+    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--out", default="jaxsafe_demo.png", help="figure path (PNG)")
+    sub.add_parser("barrier", help="print the barrier chain of one chunk and its correction")
     args = parser.parse_args(argv)
     if args.command == "demo":
+        if args.episodes < 1:
+            parser.error("--episodes must be >= 1")
+        _demo(args)
+    elif args.command == "barrier":
         _barrier_example()
     return 0
 

@@ -1,0 +1,230 @@
+"""The safety-guided flow-matching sampler (the paper's Algorithm 1) as one `lax.scan`.
+
+Notation (single sample; batch with `jax.vmap`):
+  N           number of Euler steps (num_steps); dtau = -1/N; tau_i = 1 - i/N, i = 0..N-1
+  H, d        chunk horizon and action dimension; A (H, d) the chunk
+  K           number of obstacles
+
+One scan step i:
+  A <- A + dtau * v(A, tau_i, obs)                 Euler step (eq. 1)
+  if i is scheduled:  A <- correct(A, ...).actions  min-norm CBF correction (eq. 11)
+  record min_jk B_jk(A), ||delta||, solver status
+
+The four methods are one code path; the method only picks which constraint set is solved
+and at which steps (static choices, so a new method recompiles, new values never do):
+
+  method                constraints     corrected at steps
+  "none"                -               never (plain Euler)
+  "single_step"         first transition  N-1 (post-hoc, on the finished chunk; AEGIS-like)
+  "posthoc_trajectory"  whole chain     N-1 (post-hoc)
+  "trajectory"          whole chain     correct_from..N-1 (the paper: every step)
+
+The schedule test is on the scan counter, which is never batched, so under `vmap` the
+unscheduled steps really skip the solver (`lax.cond` stays a branch).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, Literal, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxsafe import _checks, barriers, geometry, solvers
+
+__all__ = ["Sample", "sample", "METHODS"]
+
+Method = Literal["none", "single_step", "posthoc_trajectory", "trajectory"]
+METHODS = ("none", "single_step", "posthoc_trajectory", "trajectory")
+# The sampler's default solver. Inside the guided loop the safeguarded augmented
+# Lagrangian was feasible on 240 of 240 random-scene chunks where SQP (20 iterations) left
+# 7 infeasible, and it compiled and ran the same test about 18x faster on the CPU
+# (tests/test_sampler.py's random-scene case; `jaxsafe.correct` alone defaults to SQP,
+# which passes its KKT test more often on single solves: benchmarks/solver_vs_slsqp.py).
+SOLVER_METHOD = "auglag"
+
+
+class Sample(NamedTuple):
+    """What `sample` returns for one chunk.
+
+    Attributes:
+      actions: (H, d) the final chunk, in the velocity field's action units.
+      min_barrier: (N,) min over points and obstacles of B_jk (metres) of the chunk after
+        Euler step i (and its correction, if any); +inf with no obstacles.
+      correction_norm: (N,) ||delta|| applied after step i (0 where none), action units.
+      solver_status: (N,) `jaxsafe.solvers` status code of the correction after step i
+        (SUCCESS where no correction was scheduled).
+      converged: (N,) bool, the solver's KKT test (True where no correction was scheduled).
+      max_violation: () metres by which the final chunk violates its method's constraints
+        (0 for a safe chunk; for "none", of the trajectory chain, for reference).
+      status: () int32 `jaxsafe.Status` of the whole draw: NONFINITE_INPUT if the noise or
+        the velocity field produced NaN/inf at any step (then `actions` is the braking
+        fallback: translation dims 0, other non-finite entries 0, finite ones kept), else
+        the status of the last correction (SUCCESS for "none").
+      trace: (N+1, H, d) the chunk before step 0 (the noise) and after every step, or None
+        unless `return_trace=True`.
+    """
+
+    actions: jax.Array
+    min_barrier: jax.Array
+    correction_norm: jax.Array
+    solver_status: jax.Array
+    converged: jax.Array
+    max_violation: jax.Array
+    status: jax.Array
+    trace: jax.Array | None = None
+
+
+def _schedule(method: str, num_steps: int, correct_from: int) -> tuple[str | None, int]:
+    if method == "none":
+        return None, num_steps
+    if method == "trajectory":
+        return "trajectory", correct_from
+    if method == "posthoc_trajectory":
+        return "trajectory", num_steps - 1
+    return "single_step", num_steps - 1
+
+
+def _validate(velocity_fn, key, noise, obs, num_steps, horizon, action_dim, method, correct_from):
+    if not callable(velocity_fn):
+        raise ValueError(f"velocity_fn must be callable; got {type(velocity_fn).__name__}")
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}; got {method!r}")
+    for name, value, low in (
+        ("num_steps", num_steps, 1),
+        ("horizon", horizon, 1),
+        ("action_dim", action_dim, 3),
+    ):
+        if not isinstance(value, (int, np.integer)) or value < low:
+            raise ValueError(f"{name} must be an int >= {low}; got {value!r}")
+    if not isinstance(correct_from, (int, np.integer)) or not 0 <= correct_from < num_steps:
+        raise ValueError(
+            f"correct_from must be an int in [0, num_steps - 1] = [0, {num_steps - 1}]; "
+            f"got {correct_from!r}"
+        )
+    if noise is None and key is None:
+        raise ValueError("key must be a PRNG key when noise is not given; got None")
+    if noise is not None and _checks.is_concrete(noise):
+        _checks.check_shape("noise", noise, (horizon, action_dim))
+    # The field's output must match the chunk: checked abstractly, no FLOPs spent.
+    chunk = jax.ShapeDtypeStruct((horizon, action_dim), jnp.result_type(float))
+    try:
+        out = jax.eval_shape(velocity_fn, chunk, jax.ShapeDtypeStruct((), chunk.dtype), obs)
+    except Exception as err:  # the user's function failed on the declared shapes
+        raise ValueError(
+            f"velocity_fn failed on a chunk of shape (horizon, action_dim) = "
+            f"({horizon}, {action_dim}): {err}"
+        ) from err
+    if getattr(out, "shape", None) != (horizon, action_dim):
+        raise ValueError(
+            f"velocity_fn must return shape (horizon, action_dim) = ({horizon}, {action_dim}); "
+            f"got {getattr(out, 'shape', type(out).__name__)}: does the field's horizon or "
+            "action dimension differ from the sampler's?"
+        )
+
+
+def sample(
+    velocity_fn: Callable[[jax.Array, jax.Array, Any], jax.Array],
+    key: jax.Array | None,
+    obs: Any,
+    p0: Any,
+    obstacles: geometry.Spheres,
+    config: barriers.SafetyConfig,
+    predictor: Callable[[jax.Array, Any], jax.Array],
+    *,
+    method: Method = "trajectory",
+    num_steps: int = 10,
+    horizon: int = 10,
+    action_dim: int = 7,
+    noise: jax.Array | None = None,
+    correct_from: int = 0,
+    return_trace: bool = False,
+    solver_options: dict | None = None,
+) -> Sample:
+    """Draws one action chunk by safety-guided Euler integration of `velocity_fn`.
+
+    Args:
+      velocity_fn: `(actions (H, d), tau (), obs) -> (H, d)`, flow time 1 (noise) -> 0
+        (actions), as openpi's pi0 (`jaxsafe.policies.from_forward_time` adapts the other
+        convention).
+      key: PRNG key for the initial noise N(0, I) of shape (H, d); unused if `noise` given.
+      obs: the field's conditioning, any pytree; traced, so new values never recompile.
+      p0: the predictor's state: the end-effector position (3,) for `SingleIntegrator`.
+      obstacles: K spheres (K = 0 allowed).
+      config: the safety constraints (semi-axes, d_safe, gamma).
+      predictor: `(actions (H, d), p0) -> (H+1, 3)` positions in metres.
+      method: "none", "single_step", "posthoc_trajectory" or "trajectory" (module doc).
+      num_steps: N Euler steps. horizon: H. action_dim: d (>= 3; dims 0-2 translate).
+      noise: (H, d) initial chunk replacing the draw from `key`.
+      correct_from: first Euler step (0-based) corrected by "trajectory".
+      return_trace: also return every intermediate chunk (for plots).
+      solver_options: keyword options of `jaxsafe.correct` (method, max_iters,
+        action_bound, ...); the method defaults to `SOLVER_METHOD` ("auglag").
+    Returns:
+      A `Sample`.
+    """
+    _validate(velocity_fn, key, noise, obs, num_steps, horizon, action_dim, method, correct_from)
+    options = {"method": SOLVER_METHOD, **(solver_options or {})}
+    mode, first = _schedule(method, num_steps, correct_from)
+    dtype = jnp.result_type(float)
+    x0 = jax.random.normal(key, (horizon, action_dim), dtype) if noise is None else noise
+    x0 = jnp.asarray(x0, dtype)
+    taus = jnp.asarray(1.0 - np.arange(num_steps) / num_steps, dtype)
+    dtau = jnp.asarray(-1.0 / num_steps, dtype)
+
+    def min_barrier(chunk):
+        b = barriers.barrier_values(predictor(chunk, p0), obstacles, config)
+        return jnp.min(b, initial=jnp.inf)
+
+    def solve(chunk):
+        # Cold starts: the solver's own start (the closed form of the most violated
+        # constraint) beat warm-starting from the previous Euler step's multipliers, which
+        # after the field's next step can point at the wrong active set (measured: 3 of
+        # 192 random-scene chunks left infeasible warm, 0 cold). With fixed iteration
+        # budgets a warm start would not have saved time anyway.
+        return solvers.correct(chunk, p0, obstacles, config, predictor, mode=mode, **options)
+
+    def step(carry, inputs):
+        chunk, finite = carry
+        i, tau = inputs
+        stepped = chunk + dtau * velocity_fn(chunk, tau, obs)
+        # A non-finite step is not taken: the chunk freezes at its last finite value (so
+        # the solver never sees NaN) and the draw is flagged; finite draws are untouched.
+        ok_step = jnp.all(jnp.isfinite(stepped))
+        finite = finite & ok_step
+        chunk = jnp.where(ok_step, stepped, chunk)
+        if mode is None:
+            norm = jnp.zeros((), dtype)
+            status = jnp.asarray(solvers.Status.SUCCESS, jnp.int32)
+            ok = jnp.asarray(True)
+        else:
+
+            def corrected(chunk):
+                c = solve(chunk)
+                return c.actions, jnp.linalg.norm(c.delta), c.status.astype(jnp.int32), c.converged
+
+            def untouched(chunk):
+                return chunk, jnp.zeros((), dtype), jnp.int32(solvers.Status.SUCCESS), True
+
+            chunk, norm, status, ok = jax.lax.cond(i >= first, corrected, untouched, chunk)
+        outputs = (min_barrier(chunk), norm, status, jnp.asarray(ok))
+        if return_trace:
+            outputs = outputs + (chunk,)
+        return (chunk, finite), outputs
+
+    finite0 = jnp.all(jnp.isfinite(x0))
+    init = (jnp.where(jnp.isfinite(x0), x0, 0.0), finite0)
+    steps = (jnp.arange(num_steps), taus)
+    (chunk, finite), outs = jax.lax.scan(step, init, steps)
+    brake = chunk.at[:, :3].set(0.0)
+    chunk = jnp.where(finite, chunk, brake)
+    status = jnp.where(finite, outs[2][-1], solvers.Status.NONFINITE_INPUT).astype(jnp.int32)
+    final_mode = mode or "trajectory"
+    res = barriers.residuals_from_barriers(
+        barriers.barrier_values(predictor(chunk, p0), obstacles, config), config.gamma, final_mode
+    )
+    violation = jnp.maximum(0.0, -jnp.min(res, initial=jnp.inf))
+    trace = jnp.concatenate([x0[None], outs[4]], axis=0) if return_trace else None
+    return Sample(chunk, outs[0], outs[1], outs[2], outs[3], violation, status, trace)
