@@ -1,7 +1,13 @@
-"""Strict JAX for the whole suite (as equinox's tests do) and a float64 fixture."""
+"""Strict JAX for the whole suite (as equinox's tests do), a float64 fixture, and XLA's CPU
+fast-math flags (NaN/inf honoured) so MJX tests run at a usable speed; they must be set
+before JAX starts a backend, hence here, before any test runs."""
 
-import jax
-import pytest
+from jaxsafe import _xla_flags
+
+_xla_flags.enable_cpu_fast_math()
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
