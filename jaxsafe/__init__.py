@@ -3,12 +3,20 @@
 The public API; see README.md for a tour and DESIGN notes in the module docstrings.
 """
 
-from jaxsafe.barriers import SafetyConfig, barrier_values, cbf_residuals
+from jaxsafe.barriers import (
+    ArmTrajectory,
+    SafetyConfig,
+    arm_barrier_values,
+    barrier_values,
+    cbf_residuals,
+)
 from jaxsafe.dynamics import MeanStdNormalizer, QuantileNormalizer, SingleIntegrator
 from jaxsafe.geometry import (
     Spheres,
     approx_ellipsoid_sphere_distance,
+    capsule_sphere_distance,
     ellipsoid_sphere_distance,
+    point_segment_distance,
 )
 from jaxsafe.sampler import Sample, sample
 from jaxsafe.solvers import Correction, Status, correct
@@ -25,6 +33,10 @@ __all__ = [
     "cbf_residuals",
     "approx_ellipsoid_sphere_distance",
     "ellipsoid_sphere_distance",
+    "capsule_sphere_distance",
+    "point_segment_distance",
+    "ArmTrajectory",
+    "arm_barrier_values",
     "correct",
     "Correction",
     "Status",
