@@ -90,12 +90,7 @@ def main(argv=None) -> None:
     obs = jnp.zeros((OBS_DIM,))
     p0 = jnp.zeros(3)
     rows = []
-    try:
-        from tqdm.auto import tqdm
-    except ImportError:
-
-        def tqdm(x, **_):
-            return x
+    from tqdm.auto import tqdm  # a runtime dependency
 
     combos = [(f, m, b) for f in args.fields for m in args.methods for b in args.batch_sizes]
     for field_name, method, batch in tqdm(combos, desc="configurations"):

@@ -56,12 +56,7 @@ def _demo(args) -> None:
         f"{2 * scene.box_half_extents[1]:.2f} m box: {args.episodes} episodes per method, "
         f"gamma {args.gamma}, d_safe {args.d_safe} m"
     )
-    try:
-        from tqdm.auto import tqdm
-    except ImportError:  # tqdm is a dependency; a bare environment still gets the table
-
-        def tqdm(x, **_):
-            return x
+    from tqdm.auto import tqdm  # a runtime dependency
 
     for method in tqdm(DEMO_METHODS, desc="methods", unit="method"):
         start = time.perf_counter()

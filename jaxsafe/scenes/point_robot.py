@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxsafe import _pytree, barriers, geometry, sampler, solvers
+from jaxsafe.dynamics import SingleIntegrator
 from jaxsafe.policies import GaussianMixture, gaussian_mixture_velocity
 
 __all__ = [
@@ -96,9 +97,7 @@ class PlanarIntegrator:
 
     def __call__(self, actions: jax.Array, p0: jax.Array) -> jax.Array:
         planar = actions[:, :3] * jnp.asarray([1.0, 1.0, 0.0], actions.dtype)[None, :]
-        steps = self.dt * self.speed * planar
-        zero = jnp.zeros_like(steps[:1])
-        return p0[None, :] + jnp.cumsum(jnp.concatenate([zero, steps], 0), 0)
+        return SingleIntegrator(dt=self.dt, scale=self.speed)(planar, p0)
 
 
 _pytree.register(PlanarIntegrator, ["dt", "speed"])
