@@ -78,3 +78,53 @@ def check_range(
         interval = f"{'[' if low_inclusive else '('}{lo}, {hi}{']' if high_inclusive else ')'}"
         raise ValueError(f"{name} must lie in {interval}; got {_describe(arr)}")
     return arr
+
+
+def check_type(name: str, value: Any, cls: type, what: str | None = None) -> None:
+    """Raises ValueError unless `value` is an instance of `cls`."""
+    if not isinstance(value, cls):
+        want = what or cls.__name__
+        raise ValueError(f"{name} must be {want}; got {type(value).__name__}")
+
+
+def check_finite_tree(name: str, tree: Any) -> None:
+    """Raises ValueError if a concrete floating-point leaf of `tree` holds NaN or inf."""
+    leaves = jax.tree_util.tree_leaves_with_path(tree)
+    for path, leaf in leaves:
+        if not is_concrete(leaf) or isinstance(leaf, (list, tuple)):
+            continue
+        arr = np.asarray(leaf)
+        if np.issubdtype(arr.dtype, np.inexact) and not np.all(np.isfinite(arr)):
+            where = name + jax.tree_util.keystr(path)
+            raise ValueError(f"{where} must be finite; got {_describe(arr)}")
+
+
+def _struct(x: Any) -> Any:
+    return jax.ShapeDtypeStruct(np.shape(x), jnp.result_type(x))
+
+
+def check_predictor_output(predictor: Any, horizon: int, action_dim: int, dtype, p0: Any) -> None:
+    """Raises ValueError unless `predictor(actions (H, d), p0)` gives (H+1, 3) positions
+    (an array, or an object whose `ee` is one, as `jaxsafe.ArmTrajectory`). Abstract
+    evaluation only (`jax.eval_shape`): no FLOPs, and traced `p0` works."""
+    if not callable(predictor):
+        raise ValueError(
+            "predictor must be a callable (actions (H, d), p0) -> (H+1, 3) positions; "
+            f"got {type(predictor).__name__}"
+        )
+    chunk = jax.ShapeDtypeStruct((horizon, action_dim), dtype)
+    try:
+        out = jax.eval_shape(predictor, chunk, jax.tree_util.tree_map(_struct, p0))
+    except Exception as err:  # the user's predictor failed on the declared shapes
+        raise ValueError(
+            f"predictor failed on actions of shape (H, d) = ({horizon}, {action_dim}) and the "
+            f"given p0: {type(err).__name__}: {err}"
+        ) from err
+    positions = getattr(out, "ee", out)
+    shape = getattr(positions, "shape", None)
+    if shape != (horizon + 1, 3):
+        raise ValueError(
+            f"predictor must return positions of shape (H+1, 3) = ({horizon + 1}, 3) for "
+            f"actions of shape ({horizon}, {action_dim}); got "
+            f"{shape if shape is not None else type(out).__name__}"
+        )

@@ -25,6 +25,7 @@ unscheduled steps really skip the solver (`lax.cond` stays a branch).
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable
 from typing import Any, Literal, NamedTuple
 
@@ -33,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxsafe import _checks, barriers, geometry, solvers
+from jaxsafe.dynamics import SingleIntegrator
 
 __all__ = ["Sample", "sample", "METHODS"]
 
@@ -87,9 +89,53 @@ def _schedule(method: str, num_steps: int, correct_from: int) -> tuple[str | Non
     return "single_step", num_steps - 1
 
 
-def _validate(velocity_fn, key, noise, obs, num_steps, horizon, action_dim, method, correct_from):
+# `jaxsafe.correct` options that `sample` decides itself (the constraint set per method).
+_OWN_SOLVER_OPTIONS = ("mode",)
+
+
+def _solver_option_names() -> tuple[str, ...]:
+    params = inspect.signature(solvers.correct).parameters.values()
+    return tuple(
+        p.name
+        for p in params
+        if p.kind is inspect.Parameter.KEYWORD_ONLY and p.name not in _OWN_SOLVER_OPTIONS
+    )
+
+
+def _validate_key(key) -> None:
+    shape, dtype = getattr(key, "shape", None), getattr(key, "dtype", None)
+    if dtype is not None and jnp.issubdtype(dtype, jax.dtypes.prng_key):
+        if shape != ():
+            raise ValueError(f"key must be a single PRNG key (shape ()); got shape {shape}")
+        return
+    if dtype == jnp.uint32 and shape is not None and len(shape) == 1:
+        return  # a raw key, e.g. jax.random.PRNGKey(0): uint32 (2,)
+    raise ValueError(
+        "key must be a PRNG key (jax.random.key(seed)) when noise is not given; got "
+        f"{type(key).__name__}" + (f" of shape {shape}, dtype {dtype}" if shape is not None else "")
+    )
+
+
+def _validate(
+    velocity_fn,
+    key,
+    noise,
+    obs,
+    p0,
+    obstacles,
+    config,
+    predictor,
+    num_steps,
+    horizon,
+    action_dim,
+    method,
+    correct_from,
+    solver_options,
+):
     if not callable(velocity_fn):
         raise ValueError(f"velocity_fn must be callable; got {type(velocity_fn).__name__}")
+    _checks.check_type("obstacles", obstacles, geometry.Spheres, "jaxsafe.Spheres")
+    _checks.check_type("config", config, barriers.SafetyConfig, "jaxsafe.SafetyConfig")
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}; got {method!r}")
     for name, value, low in (
@@ -104,10 +150,37 @@ def _validate(velocity_fn, key, noise, obs, num_steps, horizon, action_dim, meth
             f"correct_from must be an int in [0, num_steps - 1] = [0, {num_steps - 1}]; "
             f"got {correct_from!r}"
         )
-    if noise is None and key is None:
-        raise ValueError("key must be a PRNG key when noise is not given; got None")
-    if noise is not None and _checks.is_concrete(noise):
+    if solver_options is not None:
+        if not isinstance(solver_options, dict):
+            raise ValueError(
+                f"solver_options must be a dict of jaxsafe.correct options or None; got "
+                f"{type(solver_options).__name__}"
+            )
+        allowed = _solver_option_names()
+        unknown = sorted(k for k in solver_options if k not in allowed)
+        if unknown:
+            raise ValueError(
+                f"solver_options has unknown keys {unknown}; expected a subset of {allowed} "
+                f"(sample sets {_OWN_SOLVER_OPTIONS} from its method)"
+            )
+        method_name = solver_options.get("method", SOLVER_METHOD)
+        if method_name not in solvers.METHODS:
+            raise ValueError(
+                f"solver_options['method'] must be one of {solvers.METHODS}; got {method_name!r}"
+            )
+    if noise is None:
+        _validate_key(key)
+    elif _checks.is_concrete(noise):
         _checks.check_shape("noise", noise, (horizon, action_dim))
+        _checks.check_finite("noise", noise)
+    if isinstance(predictor, SingleIntegrator):
+        if np.shape(p0) != (3,):
+            raise ValueError(
+                f"p0 must have shape (3,) (metres) for SingleIntegrator; got shape {np.shape(p0)}"
+            )
+    # Concrete state must be finite (a traced one is flagged per sample instead).
+    _checks.check_finite_tree("p0", p0)
+    _checks.check_predictor_output(predictor, horizon, action_dim, jnp.result_type(float), p0)
     # The field's output must match the chunk: checked abstractly, no FLOPs spent.
     chunk = jax.ShapeDtypeStruct((horizon, action_dim), jnp.result_type(float))
     try:
@@ -142,6 +215,7 @@ def sample(
     correct_from: int = 0,
     return_trace: bool = False,
     solver_options: dict | None = None,
+    guide_iters: int | None = None,
 ) -> Sample:
     """Draws one action chunk by safety-guided Euler integration of `velocity_fn`.
 
@@ -162,10 +236,39 @@ def sample(
       return_trace: also return every intermediate chunk (for plots).
       solver_options: keyword options of `jaxsafe.correct` (method, max_iters,
         action_bound, ...); the method defaults to `SOLVER_METHOD` ("auglag").
+      guide_iters: solver iterations (`max_iters`) of the corrections before the last
+        Euler step, whose corrections only guide the next denoising step (which absorbs
+        them); the last step's correction, which makes the chunk safe, keeps the full
+        budget. None (default) uses the full budget at every step. Static.
     Returns:
       A `Sample`.
+    Raises:
+      ValueError: for malformed input, checked eagerly before tracing: the argument, the
+        value and what was expected. Concrete `noise` and `p0` must be finite; traced ones
+        (under jit or vmap) with NaN/inf are flagged NONFINITE_INPUT per sample instead.
     """
-    _validate(velocity_fn, key, noise, obs, num_steps, horizon, action_dim, method, correct_from)
+    _validate(
+        velocity_fn,
+        key,
+        noise,
+        obs,
+        p0,
+        obstacles,
+        config,
+        predictor,
+        num_steps,
+        horizon,
+        action_dim,
+        method,
+        correct_from,
+        solver_options,
+    )
+    if guide_iters is not None and (
+        not isinstance(guide_iters, (int, np.integer))
+        or isinstance(guide_iters, bool)
+        or guide_iters < 1
+    ):
+        raise ValueError(f"guide_iters must be a positive int or None; got {guide_iters!r}")
     options = {"method": SOLVER_METHOD, **(solver_options or {})}
     mode, first = _schedule(method, num_steps, correct_from)
     dtype = jnp.result_type(float)
@@ -178,13 +281,25 @@ def sample(
         b = barriers.barrier_values(predictor(chunk, p0), obstacles, config)
         return jnp.min(b, initial=jnp.inf)
 
-    def solve(chunk):
+    def solve(chunk, **budget):
         # Cold starts: the solver's own start (the closed form of the most violated
         # constraint) beat warm-starting from the previous Euler step's multipliers, which
         # after the field's next step can point at the wrong active set (measured: 3 of
         # 192 random-scene chunks left infeasible warm, 0 cold). With fixed iteration
         # budgets a warm start would not have saved time anyway.
-        return solvers.correct(chunk, p0, obstacles, config, predictor, mode=mode, **options)
+        return solvers.correct(
+            chunk, p0, obstacles, config, predictor, mode=mode, **{**options, **budget}
+        )
+
+    last = num_steps - 1
+    # A smaller budget only where a guidance step exists (the schedule starts before the
+    # last step); the branch test is on the unbatched scan counter, a real branch.
+    split = guide_iters is not None and first < last
+
+    def correction(i, chunk):
+        if not split:
+            return solve(chunk)
+        return jax.lax.cond(i == last, solve, lambda c: solve(c, max_iters=int(guide_iters)), chunk)
 
     def step(carry, inputs):
         chunk, finite = carry
@@ -202,7 +317,7 @@ def sample(
         else:
 
             def corrected(chunk):
-                c = solve(chunk)
+                c = correction(i, chunk)
                 return c.actions, jnp.linalg.norm(c.delta), c.status.astype(jnp.int32), c.converged
 
             def untouched(chunk):
