@@ -164,6 +164,14 @@ def _stack(instances, dtype):
     return {key: jnp.asarray(np.stack(v), dtype) for key, v in out.items()}
 
 
+# Benchmarked variants: name -> keyword options of jaxsafe.correct.
+VARIANTS = {
+    "sqp": dict(method="sqp"),
+    "sqp-euclid": dict(method="sqp", curvature=False),
+    "auglag": dict(method="auglag"),
+}
+
+
 def _solver(method, gamma, d_safe, dtype, max_iters=None):
     import jax
     import jax.numpy as jnp
@@ -186,8 +194,8 @@ def _solver(method, gamma, d_safe, dtype, max_iters=None):
             jaxsafe.Spheres(centers, radii),
             config,
             predictor,
-            method=method,
             max_iters=max_iters,
+            **VARIANTS[method],
         )
 
     return jax.jit(jax.vmap(one))
@@ -234,7 +242,7 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--instances", type=int, default=1000)
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 64, 1024, 8192])
-    parser.add_argument("--methods", nargs="+", default=["sqp", "auglag"])
+    parser.add_argument("--methods", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--settings", nargs="+", default=list(SETTINGS))
     parser.add_argument(
         "--throughput-settings", nargs="+", default=["paper"], help="settings timed"

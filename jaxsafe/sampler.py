@@ -46,6 +46,12 @@ METHODS = ("none", "single_step", "posthoc_trajectory", "trajectory")
 # (tests/test_sampler.py's random-scene case; `jaxsafe.correct` alone defaults to SQP,
 # which passes its KKT test more often on single solves: benchmarks/solver_vs_slsqp.py).
 SOLVER_METHOD = "auglag"
+# Solver iterations of the guidance corrections (every scheduled step but the last). On the
+# point robot (`jaxsafe demo`'s 100 "trajectory" episodes) 3 gave 1 % collisions and 0 %
+# deadlocks against 3 % / 1 % with the full 30 at every step, in a quarter of the time:
+# the next Euler step absorbs an inexact correction, and the last one, at full budget, is
+# what makes the chunk safe.
+GUIDE_ITERS = 3
 
 
 class Sample(NamedTuple):
@@ -215,7 +221,7 @@ def sample(
     correct_from: int = 0,
     return_trace: bool = False,
     solver_options: dict | None = None,
-    guide_iters: int | None = None,
+    guide_iters: int | None = GUIDE_ITERS,
 ) -> Sample:
     """Draws one action chunk by safety-guided Euler integration of `velocity_fn`.
 
@@ -239,7 +245,8 @@ def sample(
       guide_iters: solver iterations (`max_iters`) of the corrections before the last
         Euler step, whose corrections only guide the next denoising step (which absorbs
         them); the last step's correction, which makes the chunk safe, keeps the full
-        budget. None (default) uses the full budget at every step. Static.
+        budget. Default `GUIDE_ITERS` (3); None uses the full budget at every step.
+        Static.
     Returns:
       A `Sample`.
     Raises:

@@ -131,6 +131,7 @@ class _Options(NamedTuple):
     as_iters: int
     diff: str
     has_bound: bool
+    curvature: bool
     tol: float | None
     feas_tol: float | None
 
@@ -186,7 +187,9 @@ def _linearize(prob, predictor, mode, delta, full=False):
     grad_b = jnp.moveaxis(jax.vmap(barrier_jvp)(_axis_tangents(positions)), 0, -1)
     n = delta.size
     jac_p = jac_p.reshape(positions.shape + (n,))
-    jac_b = jnp.einsum("jkc,jcn->jkn", grad_b, jac_p)  # (H+1, K, n)
+    # (H+1, K, n) as three broadcast products: XLA's CPU dot for these tiny batched
+    # matrices was 2.4x slower than the fused elementwise form (measured, batch 1024).
+    jac_b = sum(grad_b[:, :, c, None] * jac_p[:, None, c, :] for c in range(3))
     gamma = prob.config.gamma
     g = barriers.residuals_from_barriers(values, gamma, mode).reshape(-1)
     jac = barriers.residuals_from_barriers(jac_b, gamma, mode).reshape(g.shape[0], n)
@@ -223,7 +226,10 @@ def _lagrangian_hessian(prob, mode, lam, positions, values, jac_p):
     hvp = jax.vmap(lambda t: jax.jvp(grad_phi, (positions,), (t,))[1])
     blocks = jnp.moveaxis(hvp(_axis_tangents(positions)), 0, -1)  # (H+1, 3, 3)
     n = jac_p.shape[-1]
-    return jnp.eye(n, dtype=jac_p.dtype) - jnp.einsum("jan,jab,jbm->nm", jac_p, blocks, jac_p)
+    # The 3x3 blocks as broadcast products (XLA's CPU dot is slow on tiny batched
+    # matrices), then one (n, 3(H+1)) x (3(H+1), n) product.
+    curv = sum(blocks[:, :, b, None] * jac_p[:, None, b, :] for b in range(3))  # (H+1, 3, n)
+    return jnp.eye(n, dtype=jac_p.dtype) - jnp.einsum("jan,jam->nm", jac_p, curv)
 
 
 def _box(prob: _Problem):
@@ -352,17 +358,25 @@ def _sqp(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg):
         # Curvature of the constraints (Lagrangian Hessian); a preconditioner only, so it
         # is held out of derivatives, and where it is not positive definite (Cholesky
         # gives NaN) the identity replaces it. No eigh: its derivative is NaN there.
-        w = jax.lax.stop_gradient(_lagrangian_hessian(prob, mode, lam_g, positions, values, jac_p))
-        chol_w = jnp.linalg.cholesky(_damped(w))
-        chol = jnp.where(jnp.all(jnp.isfinite(chol_w)), chol_w, eye)
-        solve_lower = lambda v: jax.scipy.linalg.solve_triangular(chol, v, lower=True)  # noqa: E731
-        # min 1/2 p^T W p + x.p  s.t. A p >= r; with W = L L^T, u = L^T p, A~ = A L^-T.
-        a_t = solve_lower(a_mat.T).T
-        x_t = solve_lower(x)
+        if opts.curvature:
+            w = _lagrangian_hessian(prob, mode, lam_g, positions, values, jac_p)
+            chol_w = jnp.linalg.cholesky(_damped(jax.lax.stop_gradient(w)))
+            chol = jnp.where(jnp.all(jnp.isfinite(chol_w)), chol_w, eye)
+            solve_lower = lambda v: jax.scipy.linalg.solve_triangular(chol, v, lower=True)  # noqa: E731
+            # min 1/2 p^T W p + x.p  s.t. A p >= r; with W = L L^T, u = L^T p, A~ = A L^-T.
+            a_t = solve_lower(a_mat.T).T
+            x_t = solve_lower(x)
+        else:
+            # W = I: the step is the projection of 0 onto the linearised feasible set (no
+            # factorisation of W, no triangular solves).
+            a_t, x_t = a_mat, x
         b = r + a_t @ x_t
         lam = _dual_qp(a_t, b, state.lam, opts, reg)
         u = a_t.T @ lam - x_t
-        p = jax.scipy.linalg.solve_triangular(chol, u, lower=True, trans="T")
+        if opts.curvature:
+            p = jax.scipy.linalg.solve_triangular(chol, u, lower=True, trans="T")
+        else:
+            p = u
         p = jnp.clip(x + p, lo.reshape(-1), hi.reshape(-1)) - x  # exact box, up to rounding
         p = p.reshape(state.delta.shape)
         mu = jnp.maximum(state.mu, 2.0 * jnp.max(lam[:m], initial=0.0))
@@ -803,6 +817,7 @@ def correct(
     diff: str = "implicit",
     inner_iters: int = 3,
     qp_iters: tuple[int, int] | None = None,
+    curvature: bool = True,
     tol: float | None = None,
     feas_tol: float | None = None,
 ) -> Correction:
@@ -828,6 +843,10 @@ def correct(
       inner_iters: AL inner Gauss-Newton steps per outer step. Static.
       qp_iters: (projected-gradient, active-set) steps of the SQP's dual QP; (0, 6), or
         (0, 15) with action bounds, by default. Static.
+      curvature: SQP only: precondition each QP with the (damped) Hessian of the
+        Lagrangian (True, default), or project in the plain Euclidean metric (False:
+        no factorisations per iteration; converges linearly where the barriers' curvature
+        times the multipliers is small). Static.
       tol: KKT tolerance for `converged` (1e-7 float64, 1e-4 float32 by default).
       feas_tol: feasibility tolerance, metres (1e-7 float64, 1e-5 float32 by default).
     Returns:
@@ -855,6 +874,7 @@ def correct(
         as_iters=int(qp_iters[1]),
         diff=diff,
         has_bound=action_bound is not None,
+        curvature=bool(curvature),
         tol=tol,
         feas_tol=feas_tol,
     )

@@ -207,6 +207,23 @@ def test_correct_from_schedule():
     assert float(late.max_violation) <= 1e-4
 
 
+def test_guide_iters_budgets_only_the_guidance_steps():
+    """The guidance corrections get `guide_iters` iterations, the last one the full budget:
+    the chunk is safe either way, and a guidance budget equal to the full one is the full
+    budget (the same solver on the same numbers; XLA may fuse the two branches
+    differently, so to float32 rounding: 1e-5 action units on O(1) entries)."""
+    full = jax.jit(lambda k: _sample("trajectory", k, guide_iters=None))(jax.random.key(3))
+    same = jax.jit(
+        lambda k: _sample(
+            "trajectory", k, guide_iters=12, solver_options={"method": "auglag", "max_iters": 12}
+        )
+    )(jax.random.key(3))
+    np.testing.assert_allclose(np.asarray(same.actions), np.asarray(full.actions), atol=1e-5)
+    one = jax.jit(lambda k: _sample("trajectory", k, guide_iters=1))(jax.random.key(3))
+    assert float(one.max_violation) <= 1e-4
+    assert float(full.max_violation) <= 1e-4
+
+
 def test_field_horizon_mismatch():
     def fixed_shape_field(x, tau, obs):  # a field trained for H = 10, d = 7
         return jnp.zeros((10, 7))
@@ -234,6 +251,7 @@ def test_field_horizon_mismatch():
         ({"action_dim": 2}, "action_dim must be an int >= 3"),
         ({"correct_from": 10}, r"correct_from must be an int in \[0, num_steps - 1\]"),
         ({"noise": np.zeros((3, 7))}, r"noise must have shape \(10, 7\)"),
+        ({"guide_iters": 0}, "guide_iters must be a positive int or None"),
     ],
 )
 def test_validation(kwargs, match):

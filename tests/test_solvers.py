@@ -82,11 +82,15 @@ def test_reference_jacobian_matches_jax(x64):
     np.testing.assert_allclose(ref.jacobian_np(delta, inst, 0.9), jax.jacfwd(g)(delta), atol=1e-13)
 
 
-@pytest.mark.parametrize("method", METHODS)
-def test_matches_slsqp(x64, method):
+@pytest.mark.parametrize(
+    "options",
+    [dict(method="sqp"), dict(method="auglag"), dict(method="sqp", curvature=False)],
+    ids=["sqp", "auglag", "sqp-euclid"],
+)
+def test_matches_slsqp(x64, options):
     # SLSQP (maxiter 50, ftol 1e-8, the paper's settings) from delta = 0 on fixed instances;
     # the bars are the issue's: feasible to 1e-6 m, objective <= 1.01 x SLSQP's.
-    solve = _jit(method=method)
+    solve = _jit(**options)
     checked = 0
     for inst in _same_k(8, 2):
         x, ok, _ = ref.slsqp(inst, 0.9, 0.01)

@@ -181,7 +181,7 @@ class Episodes(NamedTuple):
     min_clearance: jax.Array  # (E,) metres, min signed distance robot disk to box
 
 
-def _episode(key, scene, config, method, solver_options):
+def _episode(key, scene, config, method, solver_options, guide_iters):
     policy = point_robot_policy(scene)
     obstacles = scene.obstacles
     predictor = scene.predictor
@@ -201,6 +201,7 @@ def _episode(key, scene, config, method, solver_options):
             horizon=scene.horizon,
             action_dim=3,
             solver_options=solver_options,
+            guide_iters=guide_iters,
         ).actions
 
         def act(pos, a):
@@ -242,11 +243,16 @@ def run_episodes(
     gamma: float = 0.9,
     d_safe: float = 0.01,
     solver_options: dict | None = None,
+    guide_iters: int | None = sampler.GUIDE_ITERS,
 ) -> Episodes:
-    """Runs `num_episodes` receding-horizon episodes with one sampling method, vmapped."""
+    """Runs `num_episodes` receding-horizon episodes with one sampling method, vmapped
+    (`solver_options`, `guide_iters`: as `jaxsafe.sample`'s)."""
     config = scene.config(gamma, d_safe)
     run = jax.jit(
-        jax.vmap(lambda k, c: _episode(k, scene, c, method, solver_options), in_axes=(0, None))
+        jax.vmap(
+            lambda k, c: _episode(k, scene, c, method, solver_options, guide_iters),
+            in_axes=(0, None),
+        )
     )
     return Episodes(*run(jax.random.split(key, num_episodes), config))
 
