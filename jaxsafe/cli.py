@@ -3,6 +3,8 @@
 jaxsafe demo      the paper's Figure 1 on the point robot: 100 episodes per method,
                   a results table and the path-distribution figure (PNG)
 jaxsafe barrier   the barrier chain of one chunk heading into an obstacle, step by step
+jaxsafe sensitivity  a (gamma, d_safe) sweep of the point robot's outcome rates with the
+                  gradients of smooth outcome measures drawn over it (PNG)
 """
 
 from __future__ import annotations
@@ -87,6 +89,25 @@ def _demo(args) -> None:
     print(f"\nFigure written to {out}")
 
 
+def _sensitivity(args) -> None:
+    import jax
+    import numpy as np
+
+    from jaxsafe import sensitivity as se
+
+    result = se.sweep(
+        jax.random.key(args.seed),
+        np.linspace(0.05, 1.0, args.gammas),
+        np.linspace(0.0, 0.05, args.d_safes),
+        num_episodes=args.episodes,
+        grad_episodes=args.grad_episodes,
+    )
+    print(se.sweep_table(result))
+    out = Path(args.out).resolve()
+    se.plot_sweep(result, out, marks={"paper": (0.9, 0.01)})
+    print(f"\nFigure written to {out}")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="jaxsafe", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -99,6 +120,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--out", default="jaxsafe_demo.png", help="figure path (PNG)")
     sub.add_parser("barrier", help="print the barrier chain of one chunk and its correction")
+    sens = sub.add_parser("sensitivity", help="(gamma, d_safe) sweep with gradient arrows")
+    sens.add_argument("--gammas", type=int, default=4, help="grid points in [0.05, 1]")
+    sens.add_argument("--d-safes", type=int, default=3, help="grid points in [0, 0.05] m")
+    sens.add_argument("--episodes", type=int, default=100, help="full episodes per cell")
+    sens.add_argument("--grad-episodes", type=int, default=4, help="short episodes per cell")
+    sens.add_argument("--seed", type=int, default=0)
+    sens.add_argument("--out", default="jaxsafe_sensitivity.png", help="figure path (PNG)")
     args = parser.parse_args(argv)
     if args.command == "demo":
         if args.episodes < 1:
@@ -106,6 +134,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         _demo(args)
     elif args.command == "barrier":
         _barrier_example()
+    elif args.command == "sensitivity":
+        if min(args.gammas, args.d_safes, args.episodes, args.grad_episodes) < 1:
+            parser.error("--gammas, --d-safes, --episodes and --grad-episodes must be >= 1")
+        _sensitivity(args)
     return 0
 
 
