@@ -426,10 +426,10 @@ def _damped(w, iters=24, floor=0.2):
     return jnp.eye(n, dtype=w.dtype) - t * s
 
 
-def _cold_multipliers(prob, predictor, mode, delta0):
+def _cold_multipliers(g, jac, delta0):
     """Closed form for a single active constraint: lam_i = -g_i / ||J_i||^2 for the most
-    violated i, zero elsewhere (the exact QP solution when only i is active)."""
-    g, jac = _linearize(prob, predictor, mode, delta0)
+    violated i, zero elsewhere (the exact QP solution when only i is active); g, J at
+    delta0."""
     i = jnp.argmin(g)
     row = jac[i]
     lam_i = jnp.maximum(-(g[i] - row @ delta0.reshape(-1)), 0.0) / jnp.maximum(
@@ -669,22 +669,28 @@ def _solve(opts, actions, p0, obstacles, config, predictor, init, bound):
         )
 
     predictor_s = rebuild(pred_s)
-    g0 = _residuals(prob, predictor_s, opts.mode, zeros)
-    safe0 = (jnp.min(g0) >= 0) & jnp.all(lo <= 0) & jnp.all(hi >= 0)
     positions0 = predictor_s(actions_s, p0_s)
     b0 = barriers.barrier_values(positions0[:1], obstacles_s, config_s)
     start_unsafe = jnp.any(b0 < 0)
 
+    in_box = jnp.all(lo <= 0) & jnp.all(hi >= 0)
     if init is None:
         delta0 = jnp.clip(zeros, lo, hi)
-        lam0 = _cold_multipliers(prob, predictor_s, opts.mode, delta0)
     else:
         delta0 = jnp.clip(_sanitize(init.delta).astype(dtype), lo, hi)
+    # One linearisation at the start serves the safety test, the cold multipliers and
+    # the regulariser (each used to cost its own: a third of a short solve's time).
+    g_start, jac0 = _linearize(prob, predictor_s, opts.mode, delta0)
+    if init is None:
+        # delta0 = 0 whenever the chunk is inside the box: g_start is g(0) then.
+        safe0 = (jnp.min(g_start) >= 0) & in_box
+        lam0 = _cold_multipliers(g_start, jac0, delta0)
+    else:
+        safe0 = (jnp.min(_residuals(prob, predictor_s, opts.mode, zeros)) >= 0) & in_box
         lam0 = jnp.maximum(_sanitize(init.multipliers).astype(dtype).reshape(-1), 0.0)
 
     solver = _SOLVERS[opts.method]
     # Scale-aware regulariser for the reduced systems: relative to the largest ||J_i||^2.
-    _, jac0 = _linearize(prob, predictor_s, opts.mode, delta0)
     reg = jax.lax.stop_gradient(
         reg_rel * jnp.maximum(jnp.max(jnp.sum(jac0 * jac0, axis=1)), jnp.finfo(dtype).tiny)
     )
