@@ -18,11 +18,9 @@ from jaxsafe import _xla_flags
 _xla_flags.enable_cpu_fast_math()
 
 import functools  # noqa: E402
+import importlib  # noqa: E402
 from collections.abc import Callable  # noqa: E402
 from typing import Any  # noqa: E402
-
-from jaxsafe.scenes import controller, panda, suites, tabletop  # noqa: E402
-from jaxsafe.scenes.tabletop import State, Tabletop, TaskSpec  # noqa: E402
 
 __all__ = [
     "scenarios",
@@ -37,20 +35,42 @@ __all__ = [
     "tabletop",
 ]
 
-_REGISTRY: dict[str, Callable[..., Any]] = {
-    name: functools.partial(tabletop.build, spec) for name, spec in suites.task_specs().items()
-}
+# The MJX modules load on first use (PEP 562), so the point-robot scene and the CLI's
+# `demo` never import MuJoCo MJX (and its optional-backend warnings).
+_SUBMODULES = ("controller", "experts", "panda", "suites", "tabletop")
+_FROM_TABLETOP = ("State", "Tabletop", "TaskSpec")
+_EXTRA: dict[str, Callable[..., Any]] = {}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _SUBMODULES:
+        return importlib.import_module(f"{__name__}.{name}")
+    if name in _FROM_TABLETOP:
+        return getattr(importlib.import_module(f"{__name__}.tabletop"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def _registry() -> dict[str, Callable[..., Any]]:
+    from jaxsafe.scenes import suites, tabletop
+
+    table = {
+        name: functools.partial(tabletop.build, spec) for name, spec in suites.task_specs().items()
+    }
+    table.update(_EXTRA)
+    return table
 
 
 def register(name: str, factory: Callable[..., Any]) -> None:
     """Adds a scene factory (e.g. the 2-D point-robot scene) under `name`."""
-    if name in _REGISTRY:
+    if name in _EXTRA or name in _registry():
         raise ValueError(f"scene {name!r} is already registered")
-    _REGISTRY[name] = factory
+    _EXTRA[name] = factory
 
 
 def scenarios(suite: str | None = None) -> tuple[str, ...]:
     """Names of the SafeLIBERO-style scenarios (32), optionally of one suite."""
+    from jaxsafe.scenes import suites
+
     names = tuple(n for n in suites.task_specs())
     if suite is not None:
         if suite not in suites.SUITES:
@@ -61,8 +81,9 @@ def scenarios(suite: str | None = None) -> tuple[str, ...]:
 
 def make(name: str, **kwargs: Any) -> Any:
     """Builds the scene registered under `name` (keyword arguments go to its factory)."""
+    table = _registry()
     try:
-        factory = _REGISTRY[name]
+        factory = table[name]
     except KeyError:
-        raise ValueError(f"unknown scene {name!r}; known: {', '.join(sorted(_REGISTRY))}") from None
+        raise ValueError(f"unknown scene {name!r}; known: {', '.join(sorted(table))}") from None
     return factory(**kwargs)
