@@ -1,6 +1,7 @@
 """Throughput of the guided sampler: chunks per second and per-chunk latency.
 
-For every method ("none", "single_step", "posthoc_trajectory", "trajectory"), two velocity
+For every method ("none", "single_step", "posthoc_trajectory", "trajectory", and
+"trajectory_full": every step at the full solver budget, guide_iters=None), two velocity
 fields (the analytic Gaussian-mixture field, and an MLP of 4 x 512 units with random
 weights standing in for a policy network's cost) and batch sizes 1, 64, 1024, 8192, it
 times `jax.jit(jax.vmap(jaxsafe.sample))` on the paper's setting (H = 10, d = 7, N = 10
@@ -33,7 +34,9 @@ import jaxsafe  # noqa: E402
 from jaxsafe import policies  # noqa: E402
 
 H, D, N, OBS_DIM = 10, 7, 10, 16
-METHODS = ("none", "single_step", "posthoc_trajectory", "trajectory")
+# Rows: sampler methods, plus "trajectory_full", the paper's method with the full solver
+# budget at every Euler step (guide_iters=None) instead of the default guidance budget.
+METHODS = ("none", "single_step", "posthoc_trajectory", "trajectory", "trajectory_full")
 
 
 def _scene():
@@ -97,6 +100,7 @@ def main(argv=None) -> None:
         field = fields[field_name]
 
         def one(key, field=field, method=method):
+            budget = {"guide_iters": None} if method == "trajectory_full" else {}
             return jaxsafe.sample(
                 field,
                 key,
@@ -105,10 +109,11 @@ def main(argv=None) -> None:
                 obstacles,
                 config,
                 predictor,
-                method=method,
+                method=method.removesuffix("_full"),
                 num_steps=N,
                 horizon=H,
                 action_dim=D,
+                **budget,
             ).actions
 
         fn = jax.jit(jax.vmap(one))
