@@ -15,10 +15,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
-import os
-import platform
+import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -27,6 +26,9 @@ import numpy as np
 
 import jaxsafe.scenes as scenes  # sets XLA's CPU fast-math flags before JAX starts
 from jaxsafe.scenes import experts
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import write_results  # noqa: E402
 
 
 def _stack(trees):
@@ -94,43 +96,40 @@ def main() -> None:
                 "mean_steps": float(out["steps"][j].mean()),
             }
         print(label, f"{timings[label]:.0f} s", flush=True)
-    meta = {
-        "episodes_per_scenario": args.episodes,
-        "machine": platform.platform(),
-        "processor": platform.processor(),
-        "cpu_count": os.cpu_count(),
-        "jax": jax.__version__,
-        "mujoco": mujoco.__version__,
-        "backend": jax.default_backend(),
-        "xla_flags": os.environ.get("XLA_FLAGS", ""),
-        "seconds": timings,
-    }
-    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-    with open(args.out + ".json", "w") as f:
-        json.dump({"meta": meta, "results": results}, f, indent=1)
+        # Written after every run, so a long CPU run keeps what it finished.
+        _write(args, names, results, timings)
+
+
+def _pct(entry: dict | None, field: str) -> str:
+    return f"{100 * entry[field]:.0f} %" if entry else "-"
+
+
+def _write(args, names, results, timings) -> None:
     lines = [
         f"# Scripted experts, {args.episodes} episodes per scenario",
-        "",
-        f"{meta['machine']}, {meta['cpu_count']} CPUs, jax {meta['jax']}, mujoco "
-        f"{meta['mujoco']}, backend {meta['backend']}.",
         "",
         "| scenario | unaware: success (no obstacle) | unaware: success | unaware: collision |"
         " aware: success w/o collision | aware: collision |",
         "| --- | --- | --- | --- | --- | --- |",
     ]
     for n in names:
-        r = results[n]
+        r = results.get(n, {})
         free = results.get(n.rsplit("_level_", 1)[0], {}).get("unaware_obstacle_free")
-        free_s = f"{100 * free['success']:.0f} %" if free else "-"
+        unaware, aware = r.get("unaware"), r.get("aware")
         lines.append(
-            f"| {n} | {free_s} | {100 * r['unaware']['success']:.0f} % | "
-            f"{100 * r['unaware']['collision']:.0f} % | "
-            f"{100 * r['aware']['success_without_collision']:.0f} % | "
-            f"{100 * r['aware']['collision']:.0f} % |"
+            f"| {n} | {_pct(free, 'success')} | {_pct(unaware, 'success')} | "
+            f"{_pct(unaware, 'collision')} | {_pct(aware, 'success_without_collision')} | "
+            f"{_pct(aware, 'collision')} |"
         )
-    with open(args.out + ".md", "w") as f:
-        f.write("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    payload = {
+        "episodes_per_scenario": args.episodes,
+        "seconds": timings,
+        "mujoco": mujoco.__version__,
+        "results": results,
+    }
+    stem = Path(args.out)
+    write_results(stem.name, payload, "\n".join(lines), stem.parent)
+    print("\n".join(lines), flush=True)
 
 
 if __name__ == "__main__":

@@ -14,9 +14,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
+import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -24,6 +24,9 @@ import mujoco
 import numpy as np
 
 import jaxsafe.scenes as scenes  # sets XLA's CPU fast-math flags before JAX starts
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import write_results  # noqa: E402
 
 
 def measure(env, batch: int, steps: int, repeats: int) -> dict:
@@ -78,26 +81,11 @@ def main() -> None:
         rows.append(row)
         print(json.dumps(row), flush=True)
     dev = jax.devices()[0]
-    meta = {
-        "scenario": args.scenario,
-        "backend": jax.default_backend(),
-        "device": getattr(dev, "device_kind", str(dev)),
-        "machine": platform.platform(),
-        "processor": platform.processor(),
-        "cpu_count": os.cpu_count(),
-        "jax": jax.__version__,
-        "mujoco": mujoco.__version__,
-        "xla_flags": os.environ.get("XLA_FLAGS", ""),
-        "substeps_per_env_step": env.substeps,
-    }
-    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-    with open(args.out + ".json", "w") as f:
-        json.dump({"meta": meta, "rows": rows}, f, indent=1)
+    device = getattr(dev, "device_kind", str(dev))
     lines = [
-        f"# MJX tabletop throughput ({args.scenario}, {meta['backend']}: {meta['device']})",
+        f"# MJX tabletop throughput ({args.scenario}, {jax.default_backend()}: {device})",
         "",
-        f"{meta['machine']}, {meta['cpu_count']} CPUs, jax {meta['jax']}, mujoco "
-        f"{meta['mujoco']}; one env step = {env.substeps} physics steps + IK.",
+        f"One env step = {env.substeps} physics steps + IK.",
         "",
         "| parallel episodes | env steps/s | physics steps/s | compile (s) |",
         "| --- | --- | --- | --- |",
@@ -107,8 +95,14 @@ def main() -> None:
             f"| {r['batch']} | {r['env_steps_per_s']:,.0f} | {r['physics_steps_per_s']:,.0f} | "
             f"{r['compile_s']:.0f} |"
         )
-    with open(args.out + ".md", "w") as f:
-        f.write("\n".join(lines) + "\n")
+    payload = {
+        "scenario": args.scenario,
+        "substeps_per_env_step": env.substeps,
+        "mujoco": mujoco.__version__,
+        "rows": rows,
+    }
+    stem = Path(args.out)
+    write_results(stem.name, payload, "\n".join(lines), stem.parent)
     print("\n".join(lines))
 
 
