@@ -5,6 +5,8 @@ jaxsafe demo      the paper's Figure 1 on the point robot: 100 episodes per meth
 jaxsafe barrier   the barrier chain of one chunk heading into an obstacle, step by step
 jaxsafe sensitivity  a (gamma, d_safe) sweep of the point robot's outcome rates with the
                   gradients of smooth outcome measures drawn over it (PNG)
+jaxsafe train     collect obstacle-unaware expert demonstrations in MJX and train the
+                  tabletop flow-matching policy (npz + json checkpoint)
 """
 
 from __future__ import annotations
@@ -108,6 +110,25 @@ def _sensitivity(args) -> None:
     print(f"\nFigure written to {out}")
 
 
+def _train(args) -> None:
+    import dataclasses
+
+    from jaxsafe.policies import trained
+
+    config = trained.TrainConfig()
+    overrides = {"episodes_per_task": args.episodes, "steps": args.steps}
+    config = dataclasses.replace(config, **{k: v for k, v in overrides.items() if v is not None})
+    _, meta = trained.train(seed=args.seed, config=config, out=args.out)
+    d = meta["data"]
+    print(
+        f"{d['successful_episodes']}/{d['episodes']} expert episodes kept, {d['samples']} samples "
+        f"({d['seconds']:.0f} s); {config.steps} training steps, final loss "
+        f"{meta['training']['final_loss']:.4f} ({meta['training']['seconds']:.0f} s); "
+        f"total {meta['total_seconds']:.0f} s"
+    )
+    print(f"Checkpoint written to {Path(args.out).resolve()}.npz/.json")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="jaxsafe", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -127,6 +148,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     sens.add_argument("--grad-episodes", type=int, default=4, help="short episodes per cell")
     sens.add_argument("--seed", type=int, default=0)
     sens.add_argument("--out", default="jaxsafe_sensitivity.png", help="figure path (PNG)")
+    train = sub.add_parser("train", help="train the tabletop flow-matching policy")
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--out", default="tabletop_flow", help="checkpoint path (no suffix)")
+    train.add_argument("--episodes", type=int, default=None, help="demonstrations per task")
+    train.add_argument("--steps", type=int, default=None, help="optimiser steps")
     args = parser.parse_args(argv)
     if args.command == "demo":
         if args.episodes < 1:
@@ -138,6 +164,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if min(args.gammas, args.d_safes, args.episodes, args.grad_episodes) < 1:
             parser.error("--gammas, --d-safes, --episodes and --grad-episodes must be >= 1")
         _sensitivity(args)
+    elif args.command == "train":
+        _train(args)
     return 0
 
 
