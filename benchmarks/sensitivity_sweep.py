@@ -40,11 +40,11 @@ PAPER = (0.9, 0.01)
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--gammas", type=int, default=4, help="grid points in [0.05, 1]")
-    parser.add_argument("--d-safes", type=int, default=3, help="grid points in [0, 0.05] m")
+    parser.add_argument("--d-safes", type=int, default=4, help="grid points in [0, 0.05] m")
     parser.add_argument("--episodes", type=int, default=100, help="full episodes per cell")
     parser.add_argument("--grad-episodes", type=int, default=4)
-    parser.add_argument("--tune-steps", type=int, default=10)
-    parser.add_argument("--tune-episodes", type=int, default=8)
+    parser.add_argument("--tune-steps", type=int, default=30)
+    parser.add_argument("--tune-episodes", type=int, default=16)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--name", default="sensitivity_sweep")
     args = parser.parse_args(argv)
@@ -58,7 +58,9 @@ def main(argv=None) -> int:
     )
     t_sweep = time.perf_counter() - t0
     t0 = time.perf_counter()
-    tuned = se.tune(k_tune, steps=args.tune_steps, num_episodes=args.tune_episodes)
+    tuned = se.tune(
+        k_tune, steps=args.tune_steps, num_episodes=args.tune_episodes, learning_rate=0.1
+    )
     t_tune = time.perf_counter() - t0
     t0 = time.perf_counter()
     rows = se.evaluate(
@@ -89,7 +91,8 @@ def main(argv=None) -> int:
         f"{args.grad_episodes} short episodes (4 replans) per cell; `{cmd.strip()}`.\n\n"
         f"{table}\n\nTuning (adam, {args.tune_steps} steps, {args.tune_episodes} short "
         f"episodes, objective progress - 100 soft collision; best iterate step "
-        f"{tuned['best_step']}), then {args.episodes} fresh full episodes each:\n\n"
+        f"{tuned['best_step']}, learning rate 0.1), then {args.episodes} fresh full "
+        "episodes each:\n\n"
         + "\n".join(compare)
         + f"\n\nTimes (compilation included): sweep {t_sweep:.0f} s, tuning {t_tune:.0f} s, "
         f"evaluation {t_eval:.0f} s.\n"

@@ -633,7 +633,8 @@ def sweep(
       numpy arrays, grid axes (D, G) (rows d_safe, columns gamma): "gammas", "d_safes",
       "collision_rate", "deadlock_rate", "success_rate", "path_length" (mean over episodes
       that reached the goal, metres; NaN if none), "mean_steps"; for each SMOOTH_MEASURES
-      name its mean (D, G) and "grad_<name>" (D, G, 2): d/dgamma, d/dd_safe (per metre).
+      name its mean "smooth_<name>" (D, G) over the short episodes and "grad_<name>"
+      (D, G, 2): d/dgamma, d/dd_safe (per metre).
     """
     options = pr.DEMO_SOLVER_OPTIONS if solver_options is None else solver_options
     gammas, d_safes = np.asarray(gammas, float), np.asarray(d_safes, float)
@@ -680,7 +681,7 @@ def sweep(
         "mean_steps": steps.mean(1).reshape(shape),
     }
     for i, name in enumerate(SMOOTH_MEASURES):
-        out[name] = values[:, i].reshape(shape)
+        out[f"smooth_{name}"] = values[:, i].reshape(shape)
         out[f"grad_{name}"] = grads[:, i, :].reshape(*shape, 2)
     return out
 
@@ -818,8 +819,9 @@ def tune(
       num_episodes: episodes per objective evaluation. The rest: `tuning_objective`'s.
     Returns:
       {"gamma", "d_safe": tuned floats, "history": [{"step", "gamma", "d_safe",
-       "objective"}], "best_step"}: the tuned values are the iterate with the best objective
-      seen (the objective is a noisy, piecewise-smooth function of the parameters).
+       "objective", "dropped_gradients"}], "best_step"}: the tuned values are the iterate
+      with the best objective seen (the objective is a noisy, piecewise-smooth function
+      of the parameters).
     """
     import optax
 
@@ -827,12 +829,12 @@ def tune(
 
     @jax.jit
     def value_and_grad(u):
-        def f(u):
+        def f(u, k):
             g, d = _constrained(u)
             return tuning_objective(
                 g,
                 d,
-                keys,
+                k[None],
                 scene,
                 weight=weight,
                 num_replans=num_replans,
@@ -840,7 +842,14 @@ def tune(
                 solver_options=solver_options,
             )
 
-        return jax.value_and_grad(f)(u)
+        # Per episode, so that an episode whose gradient is not finite (a degenerate KKT
+        # system in the implicit derivative, met in ~1 of 100 episode gradients) is left
+        # out of the mean instead of turning the parameters into NaN; the count is kept.
+        values, grads = jax.vmap(jax.value_and_grad(f), in_axes=(None, 0))(u, keys)
+        ok = jnp.all(jnp.isfinite(grads), axis=1) & jnp.isfinite(values)
+        n = jnp.maximum(jnp.sum(ok), 1)
+        grad = jnp.sum(jnp.where(ok[:, None], grads, 0.0), axis=0) / n
+        return jnp.mean(values), grad, jnp.sum(~ok)
 
     opt = optax.adam(learning_rate)
     u = _unconstrained(*init)
@@ -849,10 +858,16 @@ def tune(
     from tqdm.auto import trange
 
     for i in trange(steps + 1, desc="tuning", unit="step", disable=not progress):
-        value, grad = value_and_grad(u)
+        value, grad, dropped = value_and_grad(u)
         g, d = _constrained(u)
         history.append(
-            {"step": i, "gamma": float(g), "d_safe": float(d), "objective": float(value)}
+            {
+                "step": i,
+                "gamma": float(g),
+                "d_safe": float(d),
+                "objective": float(value),
+                "dropped_gradients": int(dropped),
+            }
         )
         if i == steps:
             break
