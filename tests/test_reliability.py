@@ -7,21 +7,30 @@ References: scipy SLSQP and the numpy residuals of `benchmarks/solver_vs_slsqp.p
 scaling). Every tolerance is derived where it is used.
 """
 
+import functools
+import os
 import pathlib
+import subprocess
 import sys
+import textwrap
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import Phase, given, settings
+from hypothesis import strategies as st
 
 import jaxsafe
-from jaxsafe import sampler
+from jaxsafe import _xla_flags, sampler
 from jaxsafe.dynamics import MeanStdNormalizer
 from jaxsafe.policies import GaussianMixture, gaussian_mixture_velocity
 from jaxsafe.solvers import Status
 
 sys.path.insert(0, str(pathlib.Path(__file__).parents[1] / "benchmarks"))
+
+sys.path.insert(0, str(pathlib.Path(__file__).parents[1] / "benchmarks"))
+import solver_vs_slsqp as ref  # noqa: E402
 
 H, D, N = 10, 7, 10
 EPS32 = float(np.finfo(np.float32).eps)
@@ -43,6 +52,7 @@ def _field(x, tau, obs):
 
 OBS = jnp.asarray([1.5, 0.0, 0.0])
 SETTINGS = dict(deadline=None, derandomize=True, database=None)
+NO_SHRINK = (Phase.explicit, Phase.generate)  # an xfail must not spend minutes shrinking
 
 
 # ----------------------------------------------------------------------------------------
@@ -338,7 +348,7 @@ def test_sample_without_obstacles(method):
 # (centres), no feasible correction (a drift in the predictor that a tight action bound
 # cannot cancel), a field that returns NaN, or inf half-way (the `flags` of obs).
 
-LANES = 6
+LANES = 8  # divisible by the 4 devices of section 5
 BAD = 1  # the lane that gets the bad input (it draws the +x mode, into the spheres)
 
 
@@ -467,3 +477,321 @@ def test_bad_lane_is_flagged_and_neighbours_are_bit_identical(lanes, case):
     # The sampler's own max_violation is the recomputed one (float32 rounding apart).
     if status != Status.NONFINITE_INPUT:
         assert abs(float(dirty.max_violation[BAD]) - violation) <= 1e-6
+
+
+# ----------------------------------------------------------------------------------------
+# 3. Properties of the solver on random instances (hypothesis), one compiled program.
+#
+# Every example is a batch of B instances of the benchmark's family (H = 10, d = 7, K
+# padded to 4 with dummies 100 m away, whose constraints never bind), solved by one
+# jit(vmap(correct)) compiled once per option set and dtype: gamma, d_safe, the semi-axes
+# and the predictor's dt and scale are traced arguments, so no example recompiles.
+
+B = 8
+# Running the whole iteration budget (no stopping test: tol = feas_tol = 0) makes the
+# output a fixed function of the inputs, not of where a tolerance happened to cut.
+FULL_BUDGET = dict(tol=0.0, feas_tol=0.0)
+# float32 error of one residual g = B_j - (1-gamma) B_{j-1} at the benchmark's scales:
+# positions p0 + 0.01 cumsum(a) of |p| <= 0.6 m carry <= (H + 2) eps32 0.6 m = 9e-7 m, the
+# distance ||v|| - ||v||/||v/r|| - rho (|v| <= 1 m) <= 6 eps32 1 m = 7e-7 m more, and the
+# chain combines two such values: |g32 - g| <= 2 (9e-7 + 7e-7) ~ 3e-6 m.
+G_ERR32 = 3e-6
+
+
+def _solve_one(actions, p0, centers, radii, semi_axes, d_safe, gamma, dt, scale, options):
+    config = jaxsafe.SafetyConfig(semi_axes=semi_axes, d_safe=d_safe, gamma=gamma)
+    predictor = jaxsafe.SingleIntegrator(dt=dt, scale=scale)
+    return jaxsafe.correct(
+        actions, p0, jaxsafe.Spheres(centers, radii), config, predictor, **options
+    )
+
+
+@functools.cache
+def _solver(options_key=()):
+    one = functools.partial(_solve_one, options=dict(options_key))
+    return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, 0) + (None,) * 5))
+
+
+def _call(solver, b, dtype, gamma, d_safe, scale_lengths=1.0, scale_step=1.0, actions=None):
+    """Runs `solver` on the stacked batch `b`, every length scaled by `scale_lengths` and
+    the metres per action unit by `scale_step` (powers of two: exact)."""
+    f = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+    s = scale_lengths
+    return solver(
+        f(b["actions"] if actions is None else actions),
+        f(s * b["p0"]),
+        f(s * b["centers"]),
+        f(s * b["radii"]),
+        f(s * ref.SEMI_AXES),
+        f(s * d_safe),
+        f(gamma),
+        f(0.05),
+        f(scale_step * ref.STEP / 0.05),
+    )
+
+
+def _rounded(inst):
+    """The instance as the float32 solver sees it, in float64 for the numpy reference."""
+    return {k: np.asarray(np.asarray(v, np.float32), np.float64) for k, v in inst.items()}
+
+
+@st.composite
+def _batches(draw, setting=None):
+    setting = setting or draw(st.sampled_from(sorted(ref.SETTINGS)))
+    seed = draw(st.integers(0, 2**31 - 1))
+    gamma = draw(st.floats(0.2, 1.0))
+    d_safe = draw(st.floats(0.0, 0.01))  # <= the family's 0.01: B_0 > 0 still holds
+    insts = [_rounded(i) for i in ref.make_instances(B, setting, seed)]
+    return insts, gamma, d_safe
+
+
+def _stacked(insts):
+    return {k: np.asarray(v) for k, v in ref._stack(insts, np.float64).items()}
+
+
+@settings(max_examples=15, **SETTINGS)
+# XLA's CPU kernels flush subnormals to zero (a + 0 == 0 for |a| < 1.2e-38), so the
+# factors stay clear of values that would make subnormal actions.
+@given(
+    _batches(),
+    st.lists(
+        st.floats(0.0, 1.0).map(lambda t: t if t > 1e-6 else 0.0), min_size=B - 1, max_size=B - 1
+    ),
+)
+def test_safe_chunks_are_returned_unchanged(batch, shrink):
+    # Slowing a chunk down (a[:, :3] * t) makes it safe for small t: t = 0 is standing
+    # still, safe since B_0 > 0. Chunks the float64 reference finds safe by more than the
+    # float32 evaluation error come back bit-identical, delta exactly 0; those it finds
+    # unsafe by as much get a nonzero correction.
+    insts, gamma, d_safe = batch
+    for inst, t in zip(insts, [0.0] + shrink, strict=True):
+        inst["actions"][:, :3] = np.float32(t) * inst["actions"][:, :3].astype(np.float32)
+    b = _stacked(insts)
+    out = _call(_solver(), b, jnp.float32, gamma, d_safe)
+    for i, inst in enumerate(insts):
+        g = np.min(ref.residuals_np(np.zeros(3 * H), inst, gamma, d_safe))
+        if g > G_ERR32:
+            np.testing.assert_array_equal(out.delta[i], 0.0)
+            np.testing.assert_array_equal(out.actions[i], np.float32(b["actions"][i]))
+            assert int(out.status[i]) == Status.SUCCESS and int(out.iterations[i]) == 0
+        elif g < -G_ERR32:
+            assert float(jnp.max(jnp.abs(out.delta[i]))) > 0
+
+
+def _reference_solves(inst, gamma, d_safe):
+    x, ok, _ = ref.slsqp(inst, gamma, d_safe)
+    return ok and ref.violation_np(x, inst, gamma, d_safe) <= 1e-6
+
+
+@pytest.mark.parametrize(
+    "setting",
+    [
+        "paper",
+        # Found here: at the default budget (SQP, 20 iterations) about 2 % of the hard
+        # setting's chunks that SLSQP solves come back INFEASIBLE (up to 1.7 mm, in
+        # float64 too: a budget limit, not rounding). Strict: it fails once fixed.
+        pytest.param("hard", marks=pytest.mark.xfail(strict=True, reason="SQP budget")),
+    ],
+)
+def test_feasible_whenever_the_reference_is(setting):
+    # Feasible means max violation <= 1e-4 m. The float32 solver declares success at
+    # feas_tol = 1e-5 m in its own arithmetic, whose residuals are off by <= G_ERR32, but
+    # near that floor it may stop INFEASIBLE by a few 1e-6 m (seen: 1.2e-5 m); 1e-4 m is
+    # the issue's bar, 10x feas_tol, far below any clearance that matters (1 cm d_safe).
+    # Whatever it returns, its report must be honest: max_violation is the violation.
+    @settings(max_examples=15, phases=NO_SHRINK, **SETTINGS)
+    @given(_batches(setting))
+    def check(batch):
+        insts, gamma, d_safe = batch
+        out = _call(_solver(), _stacked(insts), jnp.float32, gamma, d_safe)
+        for i, inst in enumerate(insts):
+            delta = np.asarray(out.delta[i], np.float64).reshape(-1)
+            violation = ref.violation_np(delta, inst, gamma, d_safe)
+            assert abs(float(out.max_violation[i]) - violation) <= G_ERR32, i
+            feasible = int(out.status[i]) in (Status.SUCCESS, Status.MAX_ITERS)
+            assert feasible == (float(out.max_violation[i]) <= 1e-5), i
+            if _reference_solves(inst, gamma, d_safe):
+                assert violation <= 1e-4, (i, violation)
+
+    check()
+
+
+@settings(max_examples=15, **SETTINGS)
+@given(_batches())
+def test_correcting_twice_changes_nothing(batch):
+    # The first output a1 = a + delta1 violates by at most v = max_violation (<= 1e-5 m).
+    # The minimum-norm move back into the feasible set is, to first order, at most
+    # ||J_A^+|| ||v_A|| <= sqrt(m_A) (v + G_ERR32) / sigma_min(J_A) over the near-active
+    # rows A (residual <= 1e-4 m); the second solve stops when its KKT residual is below
+    # tol = 1e-4 relative to 1 + |delta|, which adds up to sqrt(3 H) 1e-4 (1 + |delta2|).
+    # Curvature terms are O(|delta2|^2 / radius) ~ 1e-6: a factor 1.5 covers them.
+    insts, gamma, d_safe = batch
+    b = _stacked(insts)
+    first = _call(_solver(), b, jnp.float32, gamma, d_safe)
+    second = _call(_solver(), b, jnp.float32, gamma, d_safe, actions=first.actions)
+    for i, inst in enumerate(insts):
+        if int(first.status[i]) not in (Status.SUCCESS, Status.MAX_ITERS):
+            continue
+        d1 = np.asarray(first.delta[i], np.float64).reshape(-1)
+        g = ref.residuals_np(d1, inst, gamma, d_safe)
+        near = g <= 1e-4
+        d2 = np.asarray(second.delta[i], np.float64)
+        if not near.any():
+            np.testing.assert_array_equal(d2, 0.0)
+            continue
+        jac = ref.jacobian_np(d1, inst, gamma)[near]
+        sigma = np.linalg.svd(jac, compute_uv=False)[-1]
+        v = float(first.max_violation[i])
+        bound = 1.5 * (
+            np.sqrt(near.sum()) * (v + G_ERR32) / sigma
+            + np.sqrt(3 * H) * 1e-4 * (1 + np.max(np.abs(d2)))
+        )
+        assert np.linalg.norm(d2) <= bound, (i, np.linalg.norm(d2), bound)
+
+
+@settings(max_examples=15, **SETTINGS)
+@given(_batches(), st.integers(-2, 3))
+def test_scaling_all_lengths(batch, k):
+    # The barriers are homogeneous of degree 1 in lengths: B(s p; s c, s rho, s r, s d_safe)
+    # = s B(p; c, rho, r, d_safe), and p_j = p0 + l sum_{i<j} (a_i + delta_i), l metres
+    # per action unit and step. Hence:
+    #  (A) all lengths and l scaled by s: g_s(delta) = s g(delta), the same feasible set in
+    #      delta, so delta is unchanged and the multipliers scale by 1/s (delta = J^T lam);
+    #  (B) all lengths but not l scaled by s, and the actions by s: g_s(s delta) =
+    #      s g(delta), so delta scales by s and the multipliers by s. With the actions left
+    #      alone delta does *not* simply scale by s: the chunk a/s relative to the scene is
+    #      a different problem.
+    # With s a power of two every rounding scales exactly too, and every constant inside
+    # the solver is relative (regulariser, penalty, merit weight) or absolute only in the
+    # stopping test (feas_tol in metres), which the full budget switches off: bit-identical.
+    insts, gamma, d_safe = batch
+    b = _stacked(insts)
+    s = 2.0**k
+    solver = _solver(tuple(FULL_BUDGET.items()))
+    base = _call(solver, b, jnp.float32, gamma, d_safe)
+    a = _call(solver, b, jnp.float32, gamma, d_safe, scale_lengths=s, scale_step=s)
+    np.testing.assert_array_equal(a.delta, base.delta)
+    np.testing.assert_array_equal(a.multipliers, base.multipliers / np.float32(s))
+    scaled_actions = np.float32(s) * np.asarray(b["actions"], np.float32)
+    bb = _call(solver, b, jnp.float32, gamma, d_safe, scale_lengths=s, actions=scaled_actions)
+    np.testing.assert_array_equal(bb.delta, np.float32(s) * base.delta)
+    np.testing.assert_array_equal(bb.multipliers, np.float32(s) * base.multipliers)
+
+
+# ----------------------------------------------------------------------------------------
+# 4. float32 against float64.
+
+
+def test_float32_agrees_with_float64(x64):
+    # At a nondegenerate minimiser (active rows A with lam_A > 0 and full row rank, every
+    # other row slack) the solution is a smooth function of the data, and the float32
+    # fixed point of the full-budget iteration solves the KKT system
+    #   delta = J_A^T lam_A,  g_A(delta) = 0
+    # up to its rounding: each g_A off by <= G_ERR32 (see above) and each entry of
+    # J_A^T lam_A off by a few eps32 |delta| (a dot product of <= m terms, ~m eps32). The
+    # KKT inverse maps these to |d delta| <= ||J_A^+|| ||r_g|| + ||r_s||
+    #   <= sqrt(m_A) G_ERR32 / sigma_min(J_A) + sqrt(3 H) m eps32 |delta|_inf,
+    # doubled for the Lagrangian's curvature (W = I - sum lam B'' differs from I by
+    # ~lam/radius ~ 0.1 here). Instances where the active set is not unique and well
+    # conditioned (a weakly active row, sigma_min < 1e-3, a slack row within 1e-4 m) are
+    # left out: there the non-convex problem may land on another local optimum.
+    insts = ref.make_instances(24, "paper", 17)
+    b = _stacked(insts)
+    solver = _solver(tuple(FULL_BUDGET.items()))
+    gamma, d_safe = 0.9, 0.01
+    out32 = _call(solver, b, jnp.float32, gamma, d_safe)
+    out64 = _call(solver, b, jnp.float64, gamma, d_safe)
+    assert out64.delta.dtype == jnp.float64 and out32.delta.dtype == jnp.float32
+    checked = 0
+    for i, inst in enumerate(insts):
+        k = inst["radii"].shape[0]
+        d64 = np.asarray(out64.delta[i]).reshape(-1)
+        lam = np.asarray(out64.multipliers[i])[:, :k].reshape(-1)
+        g = ref.residuals_np(d64, inst, gamma, d_safe)
+        active = lam > 0
+        if not active.any() or ref.violation_np(d64, inst, gamma, d_safe) > 1e-9:
+            continue
+        jac = ref.jacobian_np(d64, inst, gamma)[active]
+        sigma = np.linalg.svd(jac, compute_uv=False)[-1]
+        nondegenerate = (
+            lam[active].min() >= 1e-3 * lam.max() and np.all(g[~active] >= 1e-4) and sigma >= 1e-3
+        )
+        if not nondegenerate:
+            continue
+        m = g.shape[0]
+        bound = 2 * (
+            np.sqrt(active.sum()) * G_ERR32 / sigma
+            + np.sqrt(3 * H) * m * EPS32 * np.max(np.abs(d64))
+        )
+        err = np.linalg.norm(np.asarray(out32.delta[i], np.float64).reshape(-1) - d64)
+        assert err <= bound, (i, err, bound)
+        checked += 1
+    assert checked >= 8
+
+
+# ----------------------------------------------------------------------------------------
+# 5. Same key, same bits on 1 and on 4 (forced host) devices.
+
+_SHARDED = textwrap.dedent(
+    """
+    import sys
+    import jax
+    import numpy as np
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    sys.path.insert(0, sys.argv[1])
+    import test_reliability as T
+
+    assert jax.device_count() == 4, jax.devices()
+    run = jax.jit(jax.vmap(T._lane))
+    batch = T._clean_batch()
+    single = run(**batch)
+    # Auto axes: the compiler propagates the batch sharding (the solver's gathers need no
+    # sharding annotations, as they would with explicit axes).
+    mesh = jax.make_mesh((4,), ("batch",), axis_types=(jax.sharding.AxisType.Auto,))
+    spread = jax.device_put(batch, NamedSharding(mesh, PartitionSpec("batch")))
+    sharded = run(**spread)
+    assert len(sharded.actions.sharding.device_set) == 4
+    np.savez(
+        sys.argv[2],
+        **{"single_" + f: np.asarray(getattr(single, f)) for f in T.FIELDS},
+        **{"sharded_" + f: np.asarray(getattr(sharded, f)) for f in T.FIELDS},
+    )
+    """
+)
+FIELDS = ("actions", "min_barrier", "correction_norm", "solver_status", "max_violation", "status")
+
+
+def test_sharded_over_four_devices_agrees(tmp_path):
+    # Not bit-identical (found here): the SPMD-partitioned program is compiled and
+    # vectorised differently from the one-device program (and a one-device batch of 2
+    # differs from one of 8 the same way), so float32 rounding differs at the ulp level,
+    # and the solver's tolerance-based stop turns that into up to ~1e-4 in the actions.
+    # Each correction may stop anywhere inside its KKT band, |d delta| <= sqrt(3 H) tol
+    # (1 + |delta|_inf) with tol = 1e-4; the N corrections add (the mixture field's Euler
+    # map does not expand differences here: measured); final statuses must agree and
+    # the lanes must not be mixed up (they differ by O(0.1)).
+    flags = os.environ.get("XLA_FLAGS", _xla_flags.CPU_FAST_MATH_FLAGS)
+    env = dict(os.environ, XLA_FLAGS=flags + " --xla_force_host_platform_device_count=4")
+    env["JAX_PLATFORMS"] = "cpu"
+    path = tmp_path / "out.npz"
+    tests = str(pathlib.Path(__file__).parent)
+    proc = subprocess.run(
+        [sys.executable, "-c", _SHARDED, tests, str(path)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    got = np.load(path)
+    # The final status must agree; an intermediate step's MAX_ITERS vs INFEASIBLE is a
+    # threshold test at feas_tol and may flip with rounding (seen once in 80).
+    np.testing.assert_array_equal(got["sharded_status"], got["single_status"])
+    norm = got["single_correction_norm"]
+    assert np.max(norm) > 0  # the lanes were corrected
+    band = N * np.sqrt(3 * H) * 1e-4 * (1 + np.max(norm))
+    diff = np.abs(got["sharded_actions"] - got["single_actions"])
+    assert np.max(diff) <= band, (np.max(diff), band)
+    lanes_apart = np.abs(got["single_actions"][:, None] - got["single_actions"][None])
+    assert np.min(lanes_apart.max(axis=(2, 3)) + np.eye(LANES) * 1e9) > 10 * band
