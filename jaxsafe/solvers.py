@@ -770,7 +770,9 @@ def _finish(
     )
 
 
-def _validate(actions, p0, obstacles, predictor, mode, method, max_iters, action_bound, diff, init):
+def _validate(
+    actions, p0, obstacles, config, predictor, mode, method, max_iters, action_bound, diff, init
+):
     if mode not in barriers._MODES:
         raise ValueError(f"mode must be one of {barriers._MODES}; got {mode!r}")
     if method not in METHODS:
@@ -788,12 +790,13 @@ def _validate(actions, p0, obstacles, predictor, mode, method, max_iters, action
         raise ValueError(f"actions must be a floating-point array; got dtype {actions.dtype}")
     if not isinstance(obstacles, geometry.Spheres):
         raise ValueError(f"obstacles must be jaxsafe.Spheres; got {type(obstacles).__name__}")
-    if not callable(predictor):
-        raise ValueError("predictor must be a callable (actions (H, d), p0) -> (H+1, 3)")
+    _checks.check_type("config", config, barriers.SafetyConfig, "jaxsafe.SafetyConfig")
     from jaxsafe.dynamics import SingleIntegrator  # local: dynamics does not import solvers
 
     if isinstance(predictor, SingleIntegrator) and _checks.is_concrete(p0):
         _checks.check_shape("p0", p0, (3,))
+    _checks.check_finite_tree("p0", p0)
+    _checks.check_predictor_output(predictor, *actions.shape, actions.dtype, p0)
     if action_bound is not None and _checks.is_concrete(action_bound):
         arr = np.asarray(action_bound)
         if arr.shape not in ((), (3,)):
@@ -862,7 +865,9 @@ def correct(
     """
     if max_iters is None:
         max_iters = _DEFAULT_ITERS.get(method, 10)
-    _validate(actions, p0, obstacles, predictor, mode, method, max_iters, action_bound, diff, init)
+    _validate(
+        actions, p0, obstacles, config, predictor, mode, method, max_iters, action_bound, diff, init
+    )
     for name, value in (("inner_iters", inner_iters),):
         if not isinstance(value, int) or value < 1:
             raise ValueError(f"{name} must be a positive int; got {value!r}")

@@ -90,14 +90,6 @@ CORRECT_CASES = {
     "bound shape": (dict(action_bound=np.ones(2)), ["action_bound", "(2,)", "shape (3,)"]),
     "init type": (dict(init=jnp.zeros((H, 3))), ["init", "ArrayImpl", "Correction"]),
     "obstacles type": (dict(obstacles=[[0.1, 0, 0]]), ["obstacles", "list", "Spheres"]),
-}
-
-# Gaps in `solvers._validate` (not this file's to edit); strict, so they fail loudly
-# once fixed. The change needed is in the final report of issue 8's work:
-#   _checks.check_type("config", config, barriers.SafetyConfig, "jaxsafe.SafetyConfig")
-#   _checks.check_finite_tree("p0", p0)
-#   _checks.check_predictor_output(predictor, *actions.shape, actions.dtype, p0)
-CORRECT_GAPS = {
     "config type": (dict(config={"gamma": 0.5}), ["config", "dict", "SafetyConfig"]),
     "p0 nan": (dict(p0=jnp.asarray([np.nan, 0.0, 0.0])), ["p0", "nan", "finite"]),
     "predictor output": (
@@ -122,22 +114,6 @@ def test_correct_rejects_bad_input(case):
     options = {k: v for k, v in change.items() if k not in args}
     args.update({k: v for k, v in change.items() if k in args})
     _raises_naming(jax.jit(lambda: jaxsafe.correct(**args, **options)), words)
-
-
-@pytest.mark.parametrize(
-    "case",
-    [
-        pytest.param(c, marks=pytest.mark.xfail(strict=True, reason="solvers._validate gap"))
-        for c in sorted(CORRECT_GAPS)
-    ],
-)
-def test_correct_rejects_bad_input_gaps(case):
-    change, words = CORRECT_GAPS[case]
-    args = _correct_args()
-    args.update(change)
-    # Under jit the closed-over arguments are still concrete, so the eager checks see them,
-    # and a missed check costs one compilation instead of op-by-op dispatch.
-    _raises_naming(jax.jit(lambda: jaxsafe.correct(**args)), words)
 
 
 # Constructors validate what `correct` and `sample` receive as obstacles and configs.
