@@ -10,7 +10,7 @@
    tuned and the paper's values are evaluated on 100 full episodes each (fresh keys).
 
     python benchmarks/sensitivity_sweep.py                       # the committed run
-    python benchmarks/sensitivity_sweep.py --gammas 3 --d-safes 2 --episodes 10   # quick
+    python benchmarks/sensitivity_sweep.py --gammas 3 --d-safes 2 --episodes 10  # quick
 
 Writes benchmarks/results/sensitivity_sweep.{json,md,png}.
 """
@@ -39,8 +39,8 @@ PAPER = (0.9, 0.01)
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--gammas", type=int, default=4, help="grid points in [0.05, 1]")
-    parser.add_argument("--d-safes", type=int, default=4, help="grid points in [0, 0.05] m")
+    parser.add_argument("--gammas", type=int, default=6, help="grid points in [0.05, 1]")
+    parser.add_argument("--d-safes", type=int, default=6, help="grid points in [0, 0.05] m")
     parser.add_argument("--episodes", type=int, default=100, help="full episodes per cell")
     parser.add_argument("--grad-episodes", type=int, default=4)
     parser.add_argument("--tune-steps", type=int, default=30)

@@ -697,9 +697,10 @@ def plot_sweep(result: dict, path, marks: dict | None = None) -> None:
     """Heat maps of the sweep's outcome rates with the smooth measures' gradients as arrows.
 
     Each panel: one outcome over (gamma, d_safe), and arrows of the gradient of its smooth
-    counterpart (soft collision, deadlock measure, short-episode path length) in axis
-    units normalised by the grid's extent (so an arrow's direction is the steepest ascent
-    on the plotted square; lengths are relative within the panel).
+    counterpart (soft collision, deadlock measure, short-episode path length): the
+    direction of steepest ascent in axis units normalised by the grid's extent, drawn at
+    unit length (magnitudes are in `sweep`'s output and the table); a dot where the
+    measure does not move.
 
     Args:
       result: `sweep`'s output (numpy arrays). path: the PNG to write.
@@ -720,20 +721,26 @@ def plot_sweep(result: dict, path, marks: dict | None = None) -> None:
         mesh = ax.pcolormesh(gg, dd * 1000, z, shading="nearest", cmap="viridis")
         fig.colorbar(mesh, ax=ax, label=f"{title}" + (" (%)" if unit == "%" else ""))
         grad = np.asarray(result[f"grad_{smooth}"])
-        u, v = grad[..., 0] * span_g, grad[..., 1] * span_d  # per unit of the axes' extent
-        norm = np.nanmax(np.hypot(u, v)) or 1.0
-        # Arrow components on the plotted (gamma, mm) axes: scale back by the extents.
+        # Components per unit of the axes' extent; the gradients span orders of magnitude
+        # across the grid, so arrows show the direction (unit length, 0.4 of a cell) and
+        # cells where the measure does not move (|grad| < 1e-9) get a dot.
+        u, v = grad[..., 0] * span_g, grad[..., 1] * span_d
+        mag = np.hypot(u, v)
+        flat = ~(mag > 1e-9)
+        safe = np.where(flat, 1.0, mag)
+        cell = 0.4 / max(len(g) - 1, len(d) - 1, 1)
         ax.quiver(
-            gg,
-            dd * 1000,
-            u / norm * span_g,
-            v / norm * span_d * 1000,
+            gg[~flat],
+            dd[~flat] * 1000,
+            (u / safe * cell * span_g)[~flat],
+            (v / safe * cell * span_d * 1000)[~flat],
             angles="xy",
             scale_units="xy",
-            scale=2.5 * max(len(g), len(d)) / 1.0,
+            scale=1.0,
             color="white",
-            width=0.006,
+            width=0.007,
         )
+        ax.plot(gg[flat], dd[flat] * 1000, ".", color="white", ms=3)
         for label, (mg, md) in (marks or {}).items():
             ax.plot(mg, md * 1000, "o", mfc="none", mec="red", ms=10, mew=2)
             ax.annotate(
@@ -746,7 +753,7 @@ def plot_sweep(result: dict, path, marks: dict | None = None) -> None:
             )
         ax.set_xlabel("gamma")
         ax.set_ylabel("d_safe (mm)")
-        ax.set_title(f"{title}; arrows: grad of {smooth.replace('_', ' ')}", fontsize=10)
+        ax.set_title(f"{title}; arrows: ascent of {smooth.replace('_', ' ')}", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(fig)
@@ -843,7 +850,7 @@ def tune(
             )
 
         # Per episode, so that an episode whose gradient is not finite (a degenerate KKT
-        # system in the implicit derivative, met in ~1 of 100 episode gradients) is left
+        # system in the implicit derivative: 11 of 496 in the committed tuning run) is left
         # out of the mean instead of turning the parameters into NaN; the count is kept.
         values, grads = jax.vmap(jax.value_and_grad(f), in_axes=(None, 0))(u, keys)
         ok = jnp.all(jnp.isfinite(grads), axis=1) & jnp.isfinite(values)
