@@ -75,7 +75,11 @@ OBS_DIM = 3 + 6 + 1 + 1 + 1 + 2 * N_OBJ * 3 + 3 * N_GOAL * 3 + 3 + 1 + N_GOAL + 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "tabletop_flow"
 _FORMAT = "jaxsafe.trained_policy/1"
 _MIN_HALF_RANGE = 0.01  # floor of (q99 - q01) / 2: rotation dims are constant in the data
-_EPISODES_PER_CALL = 4  # episodes per task in one compiled call (a progress-bar tick)
+# Episodes per task in one compiled call (a progress-bar tick). Kept small: on this 2-core
+# CPU (jax 0.10.2), vmapped MJX programs over 64 or more worlds hung in XLA's runtime
+# (every thread idle, the result never ready), with and without the persistent
+# compilation cache and with synchronous dispatch; 32 worlds ran.
+_EPISODES_PER_CALL = 2
 _DONE_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)  # the finished expert's action
 
 
@@ -158,11 +162,11 @@ class TrainConfig:
       weight_decay: AdamW's.
     """
 
-    episodes_per_task: int = 24
+    episodes_per_task: int = 8
     action_noise: float = 0.15
     width: int = 384
     depth: int = 4
-    steps: int = 12000
+    steps: int = 6000
     batch_size: int = 256
     learning_rate: float = 1e-3
     warmup: int = 500
@@ -632,22 +636,28 @@ def rollout(
     policy: TrainedPolicy,
     scenario_names: Sequence[str],
     episodes: int,
-    obstacle_free: bool,
+    obstacle_free: bool | Sequence[bool],
     key: jax.Array,
     *,
     execute: int = 5,
     num_steps: int = 10,
     method: str = "none",
     config: Any = None,
+    episodes_per_call: int = 1,
     progress: bool = True,
 ) -> dict[str, np.ndarray]:
     """Closed-loop episodes of the policy through `jaxsafe.sample`, vmapped over scenarios
     x episodes (the benchmark's seeded episodes 0..episodes-1).
 
+    `obstacle_free` is one flag or one per scenario (so obstacle-free and obstacle runs
+    share one compiled program and one call).
+
     Every `execute` control steps a chunk is drawn (num_steps Euler steps, `method`;
     obstacles from the scene, single-integrator predictor through the policy's
     normaliser), un-normalised and its first `execute` actions run. Returns per
     (scenario, episode) arrays: success, collided, robot_contact, steps.
+    `episodes_per_call` episodes of every scenario run in one batch (one compiled program;
+    see `_EPISODES_PER_CALL` on why batches stay small on the CPU).
     """
     from tqdm.auto import tqdm
 
@@ -665,8 +675,9 @@ def rollout(
     def env_of(arr, par):
         return dataclasses.replace(base, model_arrays=arr, params=par)
 
-    def reset_one(arr, par, episode):
-        return env_of(arr, par).reset(episode, obstacle_free)
+    def reset_one(arr, par, free, episode):
+        key = jax.random.fold_in(jax.random.PRNGKey(par.seed), episode)  # as Tabletop.reset
+        return env_of(arr, par).reset_from_key(key, free)
 
     def chunk_one(pol, arr, par, task, state, key):
         env = env_of(arr, par)
@@ -693,22 +704,31 @@ def rollout(
         state, _ = jax.lax.scan(body, state, actions[:execute])
         return state
 
-    reset_fn = jax.jit(jax.vmap(jax.vmap(reset_one, (None, None, 0)), (0, 0, None)))
+    reset_fn = jax.jit(jax.vmap(jax.vmap(reset_one, (None, None, None, 0)), (0, 0, 0, None)))
     inner = jax.vmap(chunk_one, (None, None, None, None, 0, 0))
     chunk_fn = jax.jit(jax.vmap(inner, (None, 0, 0, 0, 0, 0)))
-    state = reset_fn(arrays, params, jnp.arange(episodes))
+    free = jnp.asarray(np.broadcast_to(np.asarray(obstacle_free, bool), (len(scenario_names),)))
     limit = max(e.step_limit for e in envs)
     n_s = len(scenario_names)
-    bar = tqdm(range(math.ceil(limit / execute)), desc="policy rollouts", disable=not progress)
-    for r in bar:
-        keys = jax.random.split(jax.random.fold_in(key, r), n_s * episodes)
-        state = chunk_fn(policy, arrays, params, tasks, state, keys.reshape(n_s, episodes, -1))
-        if not np.asarray(~state.done).any():
-            break
+    per_call = max(1, min(episodes, episodes_per_call))
+    results = []
+    bar = tqdm(total=episodes, desc="policy episodes per scenario", disable=not progress)
+    for first in range(0, episodes, per_call):
+        eps = jnp.arange(first, first + per_call)  # the last call may run a few extra
+        state = reset_fn(arrays, params, free, eps)
+        for r in range(math.ceil(limit / execute)):
+            keys = jax.random.split(jax.random.fold_in(key, first * 100_003 + r), n_s * per_call)
+            state = chunk_fn(policy, arrays, params, tasks, state, keys.reshape(n_s, per_call, -1))
+            if not np.asarray(~state.done).any():
+                break
+        results.append(
+            {
+                "success": np.asarray(state.success),
+                "collided": np.asarray(state.collided),
+                "robot_contact": np.asarray(state.robot_contact),
+                "steps": np.asarray(state.steps),
+            }
+        )
+        bar.update(min(per_call, episodes - first))
     bar.close()
-    return {
-        "success": np.asarray(state.success),
-        "collided": np.asarray(state.collided),
-        "robot_contact": np.asarray(state.robot_contact),
-        "steps": np.asarray(state.steps),
-    }
+    return {k: np.concatenate([r[k] for r in results], 1)[:, :episodes] for k in results[0]}
