@@ -9,6 +9,7 @@ Writes benchmarks/results/expert_rates.json and .md (machine and versions includ
 
     python benchmarks/expert_rates.py                  # 50 episodes per scenario
     python benchmarks/expert_rates.py --episodes 8 --scenarios spatial_1_level_I
+    python benchmarks/expert_rates.py --episodes 20 --chunk 2    # the 2-core CPU
 """
 
 from __future__ import annotations
@@ -35,8 +36,12 @@ def _stack(trees):
     return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
 
 
-def run(envs, episodes: int, aware: bool, obstacle_free: bool) -> dict:
-    """Rolls the expert out on `episodes` seeded episodes of every env; per-env arrays."""
+def run(envs, episodes: int, aware: bool, obstacle_free: bool, chunk: int = 0) -> dict:
+    """Rolls the expert out on `episodes` seeded episodes of every env; per-env arrays.
+
+    chunk > 0 runs `chunk` envs per call (one compilation: every call has the same shapes;
+    the last chunk is padded with repeats and trimmed): on the 2-core CPU, MJX batches of
+    a few hundred worlds stalled in XLA's CPU runtime."""
     base = envs[0]
     arrays = _stack([e.model_arrays for e in envs])
     params = _stack([e.params for e in envs])
@@ -61,8 +66,16 @@ def run(envs, episodes: int, aware: bool, obstacle_free: bool) -> dict:
         }
 
     fn = jax.jit(jax.vmap(jax.vmap(one, (None, None, 0)), (0, 0, None)))
-    out = fn(arrays, params, jnp.arange(episodes))
-    return {k: np.asarray(v) for k, v in out.items()}
+    n = len(envs)
+    size = chunk if 0 < chunk < n else n
+    parts = []
+    for start in range(0, n, size):
+        idx = jnp.asarray([min(i, n - 1) for i in range(start, start + size)])
+        take = lambda x, idx=idx: x[idx]  # noqa: E731
+        out = fn(jax.tree.map(take, arrays), jax.tree.map(take, params), jnp.arange(episodes))
+        parts.append({k: np.asarray(v)[: n - start] for k, v in out.items()})
+        print(f"  {min(start + size, n)}/{n} scenarios", flush=True)
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
 def main() -> None:
@@ -70,6 +83,9 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--scenarios", nargs="*", default=None)
     parser.add_argument("--out", default="benchmarks/results/expert_rates")
+    parser.add_argument(
+        "--chunk", type=int, default=0, help="scenarios per call (0: all at once, e.g. a GPU)"
+    )
     args = parser.parse_args()
     names = args.scenarios or list(scenes.scenarios())
     envs = [scenes.make(n) for n in names]
@@ -82,7 +98,7 @@ def main() -> None:
     )
     for label, aware, free, which in runs:
         t0 = time.perf_counter()
-        out = run([envs[i] for i in which], args.episodes, aware, free)
+        out = run([envs[i] for i in which], args.episodes, aware, free, args.chunk)
         timings[label] = time.perf_counter() - t0
         for j, i in enumerate(which):
             key = names[i].rsplit("_level_", 1)[0] if free else names[i]
