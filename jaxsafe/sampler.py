@@ -246,7 +246,8 @@ def sample(
         Euler step, whose corrections only guide the next denoising step (which absorbs
         them); the last step's correction, which makes the chunk safe, keeps the full
         budget. Default `GUIDE_ITERS` (3); None uses the full budget at every step.
-        Static.
+        The guidance corrections are differentiated through their iterations
+        (`diff="unrolled"`); `solver_options["diff"]` applies to the last one. Static.
     Returns:
       A `Sample`.
     Raises:
@@ -306,7 +307,11 @@ def sample(
     def correction(i, chunk):
         if not split:
             return solve(chunk)
-        return jax.lax.cond(i == last, solve, lambda c: solve(c, max_iters=int(guide_iters)), chunk)
+        # Implicit differentiation is exact only at a converged solution, which a short
+        # guidance solve need not reach: its derivative is taken through its few
+        # iterations instead (cheap at this budget); `diff` applies to the last step.
+        guide = {"max_iters": int(guide_iters), "diff": "unrolled"}
+        return jax.lax.cond(i == last, solve, lambda c: solve(c, **guide), chunk)
 
     def step(carry, inputs):
         chunk, finite = carry
