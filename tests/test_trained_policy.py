@@ -99,7 +99,8 @@ def test_shipped_checkpoint_is_small_and_described(shipped):
 def test_shipped_policy_samples_finite_chunks(shipped, method):
     obs = _obs(shipped, task=5)
     p0 = obs[:3]  # the observation starts with the TCP position
-    obstacles = jaxsafe.Spheres(centers=p0[None, :] + jnp.asarray([[0.05, 0.0, 0.0]]), radii=[0.03])
+    # 0.15 m along x: outside the margin at p0, within reach of a chunk heading that way.
+    obstacles = jaxsafe.Spheres(centers=p0[None, :] + jnp.asarray([[0.15, 0.0, 0.0]]), radii=[0.02])
     predictor = jaxsafe.SingleIntegrator(normalizer=shipped.normalizer)
     keys = jax.random.split(jax.random.PRNGKey(0), 4)
     draw = jax.jit(
@@ -115,11 +116,13 @@ def test_shipped_policy_samples_finite_chunks(shipped, method):
     assert np.all(np.abs(env_actions) < 3.0)  # scene units are [-1, 1]; outputs stay near
 
 
-def _openpi_style(policy, obs):
-    # What openpi's sample_actions closes over: the observation (its KV cache) is fixed,
-    # the step sees batched x_t (B, H, D) and time (B,), t = 1 is noise.
+def _openpi_style(policy, obs, batched):
+    # What openpi's sample_actions closes over: the observation (its KV cache) is fixed;
+    # the step sees x_t and time, t = 1 is noise (batched: (B, H, D) and (B,)).
     def denoise_step(x_t, time):
-        return jax.vmap(policy, (0, 0, None))(x_t, time, obs)
+        if batched:
+            return jax.vmap(policy, (0, 0, None))(x_t, time, obs)
+        return policy(x_t, time, obs)
 
     stats = {
         "norm_stats": {
@@ -132,14 +135,15 @@ def _openpi_style(policy, obs):
     return denoise_step, stats
 
 
-def test_adapter_gives_the_direct_chunk_openpi_convention(shipped):
+@pytest.mark.parametrize("batched", [False, True])
+def test_adapter_gives_the_direct_chunk_openpi_convention(shipped, batched):
     obs = _obs(shipped, task=3)
     p0 = obs[:3]
-    obstacles = jaxsafe.Spheres(centers=p0[None, :] + jnp.asarray([[0.06, 0.0, 0.0]]), radii=[0.03])
+    obstacles = jaxsafe.Spheres(centers=p0[None, :] + jnp.asarray([[0.15, 0.0, 0.0]]), radii=[0.02])
     config = jaxsafe.SafetyConfig()
     noise = jax.random.normal(jax.random.PRNGKey(7), (H, D))
-    step, stats = _openpi_style(shipped, obs)
-    g = adapters.guard(step, stats, takes_obs=False, batched=True)
+    step, stats = _openpi_style(shipped, obs, batched)
+    g = adapters.guard(step, stats, takes_obs=False, batched=batched)
     direct_pred = jaxsafe.SingleIntegrator(normalizer=shipped.normalizer)
 
     def run(field, predictor, o):
@@ -157,11 +161,18 @@ def test_adapter_gives_the_direct_chunk_openpi_convention(shipped):
 
     via = jax.jit(lambda: run(g.velocity, g.predictor, None))()
     direct = jax.jit(lambda: run(shipped, direct_pred, obs))()
-    np.testing.assert_array_equal(via.actions, direct.actions)
-    np.testing.assert_array_equal(
-        g.normalizer.unnormalize(via.actions), shipped.normalizer.unnormalize(direct.actions)
+    if batched:
+        # A batch of one is a matrix product where the direct call is a vector product:
+        # XLA's kernels round differently, so equal to float32 precision, not bitwise.
+        np.testing.assert_allclose(via.actions, direct.actions, atol=2e-5)
+    else:
+        np.testing.assert_array_equal(via.actions, direct.actions)
+        np.testing.assert_array_equal(g.predictor(via.actions, p0), direct_pred(direct.actions, p0))
+    np.testing.assert_allclose(
+        g.normalizer.unnormalize(via.actions),
+        shipped.normalizer.unnormalize(direct.actions),
+        atol=2e-5,
     )
-    np.testing.assert_array_equal(g.predictor(via.actions, p0), direct_pred(direct.actions, p0))
 
 
 def test_adapter_forward_convention_matches(shipped):
