@@ -75,10 +75,10 @@ OBS_DIM = 3 + 6 + 1 + 1 + 1 + 2 * N_OBJ * 3 + 3 * N_GOAL * 3 + 3 + 1 + N_GOAL + 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "tabletop_flow"
 _FORMAT = "jaxsafe.trained_policy/1"
 _MIN_HALF_RANGE = 0.01  # floor of (q99 - q01) / 2: rotation dims are constant in the data
-# Episodes per task in one compiled call (a progress-bar tick). Kept small: on this 2-core
-# CPU (jax 0.10.2), vmapped MJX programs over 64 or more worlds hung in XLA's runtime
-# (every thread idle, the result never ready), with and without the persistent
-# compilation cache and with synchronous dispatch; 32 worlds ran.
+# Episodes per task in one compiled call (a progress-bar tick). On this shared 2-core CPU
+# (jax 0.10.2) vmapped MJX programs of 32 to 320 worlds hung inside XLA's runtime with its
+# default threading (every thread idle, the result never ready); with
+# --xla_cpu_multi_thread_eigen=false and the process pinned to one core they ran (README).
 _EPISODES_PER_CALL = 2
 _DONE_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)  # the finished expert's action
 
