@@ -74,8 +74,9 @@ METHODS = ("sqp", "auglag")
 DEFAULT_METHOD = "sqp"
 _DIFFS = ("implicit", "unrolled")
 # SQP: 10 left 0.2 % of the paper-setting benchmark (and one test instance, 16 needed)
-# short of feasibility; 20 is the budget ANCHORS measured as ~99 % at SLSQP quality.
-_DEFAULT_ITERS = {"sqp": 20, "auglag": 12}
+# short of feasibility; 20 left a chunk SLSQP solves at 5-8e-4 m in the reliability
+# property test (paper instances, gamma down to 0.2); 30 solves it.
+_DEFAULT_ITERS = {"sqp": 30, "auglag": 12}
 # Backtracking factors tried in parallel by the line searches (a fixed-cost search).
 _ALPHAS = tuple(0.5**i for i in range(8))
 _ARMIJO = 1e-4
@@ -844,7 +845,7 @@ def correct(
       predictor: `(actions (H, d), p0) -> (H+1, 3)` positions, metres, differentiable by jax.
       mode: "trajectory" (paper) or "single_step". Static.
       method: "sqp" (default) or "auglag". Static.
-      max_iters: SQP iterations / AL outer iterations (static; 20 / 12 by default).
+      max_iters: SQP iterations / AL outer iterations (static; 30 / 12 by default).
       init: a previous `Correction` (delta and multipliers) to warm-start from, e.g. the
         previous Euler step's. Same H, K and mode.
       action_bound: () or (3,) > 0: |a[:, :3] + delta| <= action_bound, action units.

@@ -563,7 +563,7 @@ def _reference_solves(inst, gamma, d_safe):
     "setting",
     [
         "paper",
-        # Found here: at the default budget (SQP, 20 iterations) about 2 % of the hard
+        # Found here: at the default budget (SQP, 20 iterations; 30 since) about 2 % of the hard
         # setting's chunks that SLSQP solves come back INFEASIBLE (up to 1.7 mm, in
         # float64 too: a budget limit, not rounding). Strict: it fails once fixed.
         pytest.param("hard", marks=pytest.mark.xfail(strict=True, reason="SQP budget")),
