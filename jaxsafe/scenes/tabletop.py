@@ -1013,13 +1013,15 @@ _TEMPLATE: dict[str, mjx.Model] = {}
 def _template() -> mjx.Model:
     # One per float width: put_model's arrays follow jax_enable_x64, and a template built
     # in one mode does not match scenarios built in the other.
+    # Built eagerly even when first asked for inside a trace (it is cached globally).
     key = "x64" if jax.config.read("jax_enable_x64") else "x32"
     if key not in _TEMPLATE:
         from jaxsafe.scenes import suites
 
         spec = next(iter(suites.task_specs().values()))
         mj = mujoco.MjModel.from_xml_string(scene_mjcf(spec, visual=False))
-        _TEMPLATE[key] = mjx.put_model(mj, impl="jax")
+        with jax.ensure_compile_time_eval():
+            _TEMPLATE[key] = mjx.put_model(mj, impl="jax")
     return _TEMPLATE[key]
 
 
