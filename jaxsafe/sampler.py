@@ -137,7 +137,14 @@ def _validate(
     method,
     correct_from,
     solver_options,
+    guide_iters,
 ):
+    if guide_iters is not None and (
+        not isinstance(guide_iters, (int, np.integer))
+        or isinstance(guide_iters, bool)
+        or guide_iters < 1
+    ):
+        raise ValueError(f"guide_iters must be a positive int or None; got {guide_iters!r}")
     if not callable(velocity_fn):
         raise ValueError(f"velocity_fn must be callable; got {type(velocity_fn).__name__}")
     _checks.check_type("obstacles", obstacles, geometry.Spheres, "jaxsafe.Spheres")
@@ -270,13 +277,8 @@ def sample(
         method,
         correct_from,
         solver_options,
+        guide_iters,
     )
-    if guide_iters is not None and (
-        not isinstance(guide_iters, (int, np.integer))
-        or isinstance(guide_iters, bool)
-        or guide_iters < 1
-    ):
-        raise ValueError(f"guide_iters must be a positive int or None; got {guide_iters!r}")
     options = {"method": SOLVER_METHOD, **(solver_options or {})}
     mode, first = _schedule(method, num_steps, correct_from)
     dtype = jnp.result_type(float)
