@@ -341,7 +341,7 @@ def _sqp(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg):
         g = _residuals(prob, predictor, mode, x)
         return 0.5 * jnp.sum(x * x) + mu * jnp.sum(jnp.maximum(-g, 0.0))
 
-    def step(state, _):
+    def step(state):
         x = state.delta.reshape(-1)
         g, jac, positions, values, jac_p = _linearize(prob, predictor, mode, state.delta, True)
         m = g.shape[0]
@@ -349,7 +349,6 @@ def _sqp(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg):
         ok = (_violation(g, state.delta, lo, hi) <= feas_tol) & (
             _kkt(state.delta, lam_g, g, jac, lo, hi) <= tol
         )
-        iterations = jnp.where(state.done, state.iterations, state.k)
         # Constraint rows of the QP in the step p:  A p >= r.
         if opts.has_bound:
             a_mat = jnp.concatenate([jac, -eye, eye])
@@ -392,7 +391,15 @@ def _sqp(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg):
         finite = jnp.all(jnp.isfinite(new)) & jnp.all(jnp.isfinite(lam))
         new = jnp.where(finite, new, state.delta)
         lam = jnp.where(finite, lam, state.lam)
-        return _SqpState(new, lam, mu, iterations, state.done | ok, state.k + 1), None
+        # The iterate that passed the test is the answer: kept, with its multipliers.
+        return _SqpState(
+            jnp.where(ok, state.delta, new),
+            jnp.where(ok, state.lam, lam),
+            jnp.where(ok, state.mu, mu),
+            jnp.where(ok, state.k, state.iterations),
+            ok,
+            state.k + 1,
+        )
 
     rows = lam0.shape[0] + (2 * n if opts.has_bound else 0)
     lam_full = jnp.zeros((rows,), delta0.dtype).at[: lam0.shape[0]].set(lam0)
@@ -404,8 +411,28 @@ def _sqp(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg):
         jnp.asarray(False),
         jnp.int32(0),
     )
-    state, _ = jax.lax.scan(step, state, None, length=opts.max_iters)
+    state = _iterate(step, state, opts)
     return state.delta, state.lam[: lam0.shape[0]], state.iterations
+
+
+def _iterate(step, state, opts):
+    """Applies `step` until `state.done` (the KKT test passed) or `opts.max_iters` steps.
+
+    Forward and implicit differentiation: a `while_loop`, so a chunk stops at the first
+    iterate that passes (one step for an already safe chunk); under vmap the loop runs
+    until every lane has stopped, with finished lanes frozen by the batching rule.
+    `diff="unrolled"` needs reverse-mode through the iterations: a `scan` of the budget
+    with finished lanes frozen by hand, which gives the same iterates.
+    """
+    if opts.diff == "unrolled":
+
+        def frozen(s, _):
+            new = step(s)
+            return jax.tree_util.tree_map(lambda n, o: jnp.where(s.done, o, n), new, s), None
+
+        state, _ = jax.lax.scan(frozen, state, None, length=opts.max_iters)
+        return state
+    return jax.lax.while_loop(lambda s: (s.k < opts.max_iters) & ~s.done, step, state)
 
 
 def _damped(w, iters=24, floor=0.2):
@@ -496,14 +523,13 @@ def _auglag(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg):
         new = x + alpha * p.reshape(x.shape)
         return (jnp.where(jnp.all(jnp.isfinite(new)), new, x), lam, rho), None
 
-    def outer(state, _):
+    def outer(state):
         g, jac = full_lin(state.delta)
         m = g.shape[0] - (2 * n if opts.has_bound else 0)
         lam_bar = state.lam[:m]
         viol = jnp.max(jnp.maximum(-g, 0.0), initial=0.0)
         kkt = _kkt(state.delta, lam_bar, g[:m], jac[:m], lo, hi)
         ok = (viol <= feas_tol) & (kkt <= tol)
-        iterations = jnp.where(state.done, state.iterations, state.k)
         (x, _, _), _ = jax.lax.scan(
             inner, (state.delta, state.lam, state.rho), None, length=opts.inner_iters
         )
@@ -514,7 +540,16 @@ def _auglag(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg):
         raise_rho = viol_new > 0.25 * state.prev_viol
         rho = jnp.where(raise_rho, jnp.minimum(10.0 * state.rho, rho_max), state.rho)
         lam = jnp.where(jnp.all(jnp.isfinite(lam)), lam, state.lam)
-        return _AlState(x, lam, rho, viol_new, iterations, state.done | ok, state.k + 1), None
+        keep = lambda old, new: jnp.where(ok, old, new)  # noqa: E731  the passing iterate
+        return _AlState(
+            keep(state.delta, x),
+            keep(state.lam, lam),
+            keep(state.rho, rho),
+            keep(state.prev_viol, viol_new),
+            keep(state.k, state.iterations),  # the step at which the test passed
+            ok,
+            state.k + 1,
+        )
 
     g0, jac0 = full_lin(delta0)
     row = jnp.max(jnp.sum(jac0 * jac0, axis=1), initial=0.0)
@@ -530,7 +565,7 @@ def _auglag(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg):
         jnp.asarray(False),
         jnp.int32(0),
     )
-    state, _ = jax.lax.scan(outer, state, None, length=opts.max_iters)
+    state = _iterate(outer, state, opts)
     m = lam0.shape[0]
     return state.delta, state.lam[:m], state.iterations
 

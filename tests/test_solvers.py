@@ -129,7 +129,9 @@ def test_single_step_mode(x64, method):
     out = _jit(method=method, mode="single_step")(actions, p0, obstacles, config, predictor)
     assert np.all(np.asarray(out.delta[1:]) == 0.0)
     res = jaxsafe.cbf_residuals(out.actions, p0, obstacles, config, predictor, "single_step")
-    assert float(jnp.min(res)) >= -1e-9
+    # The solve stops at the first iterate that is feasible to feas_tol (1e-7 m in float64)
+    # with a small KKT residual: that is the guarantee, not exact feasibility.
+    assert float(jnp.min(res)) >= -1e-7
     assert out.multipliers.shape == (1, obstacles.radii.shape[0])
 
     from scipy.optimize import minimize
