@@ -1,5 +1,6 @@
 """The single-integrator predictor (paper eq. 7) and the action normalisers."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -35,6 +36,16 @@ def test_quantile_formula_and_round_trip(x64):
     # x = -1 -> q01, x = +1 -> q99.
     np.testing.assert_allclose(norm.unnormalize(-np.ones(7)), q01, atol=1e-15)
     np.testing.assert_allclose(norm.unnormalize(np.ones(7)), q99, atol=1e-15)
+
+
+def test_quantile_normalizer_built_inside_jit_from_constants():
+    # A closed-over policy builds its normaliser while being traced: the construction check
+    # must not turn the concrete statistics into tracers and fail.
+    q01, q99 = jnp.full(7, -2.0), jnp.full(7, 2.0)
+    out = jax.jit(lambda x: jaxsafe.QuantileNormalizer(q01, q99).unnormalize(x))(jnp.ones(7))
+    np.testing.assert_array_equal(out, jnp.full(7, 2.0))
+    with pytest.raises(ValueError, match="q99 - q01"):
+        jaxsafe.QuantileNormalizer(q99, q01)
 
 
 def test_padded_dims_pass_through(x64):

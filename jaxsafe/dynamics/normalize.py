@@ -12,6 +12,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxsafe import _checks, _pytree
 
@@ -50,7 +51,9 @@ class QuantileNormalizer:
         object.__setattr__(self, "q99", _checks.as_float_array(self.q99))
         _check_pair("QuantileNormalizer", "q01", self.q01, "q99", self.q99)
         if _checks.is_concrete(self.q01) and _checks.is_concrete(self.q99):
-            gap = jnp.asarray(self.q99) - jnp.asarray(self.q01)
+            # numpy, not jnp: inside a trace (a closed-over policy's normaliser built under
+            # jit) jnp arithmetic on concrete arrays would give a tracer.
+            gap = np.asarray(self.q99) - np.asarray(self.q01)
             _checks.check_range("QuantileNormalizer.q99 - q01", gap, low=0.0, low_inclusive=False)
 
     def unnormalize(self, x: jax.Array) -> jax.Array:
