@@ -21,10 +21,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import time
-from importlib import metadata
 
 # SLSQP solves 30-variable problems: BLAS threads only contend (measured ~5x slower with the
 # default thread pool on the shared 2-core CPU). Set before numpy loads OpenBLAS.
@@ -32,6 +30,9 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import numpy as np  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _common import machine_info  # noqa: E402
 
 SETTINGS = {
     "paper": dict(gamma=0.9, d_safe=0.01, speed=(0.5, 1.5), clearance=(0.005, 0.06)),
@@ -227,17 +228,6 @@ def _throughput(fn, instances, batch, dtype, min_time=1.0):
     return batch * calls / elapsed
 
 
-def _versions():
-    names = ["jax", "jaxlib", "numpy", "scipy", "jaxopt", "jaxsafe"]
-    out = {}
-    for name in names:
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = None
-    return out
-
-
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--instances", type=int, default=1000)
@@ -253,6 +243,9 @@ def main(argv=None):
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--min-time", type=float, default=1.0, help="seconds per timing")
     parser.add_argument("--out", default=None, help="output stem (default: results/..._<backend>)")
+    parser.add_argument(
+        "--note", default="", help="what else ran on the machine (recorded with the results)"
+    )
     args = parser.parse_args(argv)
 
     import jax
@@ -265,16 +258,8 @@ def main(argv=None):
     backend = jax.default_backend()
     here = os.path.dirname(os.path.abspath(__file__))
     stem = args.out or os.path.join(here, "results", f"solver_vs_slsqp_{backend}")
-    machine = dict(
-        platform=platform.platform(),
-        processor=platform.processor(),
-        python=sys.version.split()[0],
-        cpu_count=os.cpu_count(),
-        backend=backend,
-        devices=[d.device_kind for d in jax.devices()],
-        note="2-core CPU shared with other engineers' jobs" if backend == "cpu" else "",
-    )
-    report = dict(machine=machine, versions=_versions(), args=vars(args), settings={})
+    machine = {**machine_info(), "note": args.note}
+    report = dict(machine=machine, versions=machine["versions"], args=vars(args), settings={})
 
     for setting in args.settings:
         cfg = SETTINGS[setting]
@@ -373,9 +358,10 @@ def main(argv=None):
 def _markdown(report, batch_sizes):
     m = report["machine"]
     lines = [
-        f"Machine: {m['platform']}, {m['cpu_count']} CPUs, backend {m['backend']} "
+        f"Machine: {m['platform']}, {m['cpu_count']} CPUs, backend {m['jax_backend']} "
         f"({', '.join(sorted(set(m['devices'])))}). {m['note']}",
-        f"Versions: {', '.join(f'{k} {v}' for k, v in report['versions'].items())}.",
+        f"Versions: {', '.join(f'{k} {v}' for k, v in report['versions'].items() if v)}.",
+        f"Measured {m['date']}.",
         "",
     ]
     cols = " | ".join(f"batch {b} /s (x SLSQP)" for b in batch_sizes)
