@@ -9,13 +9,13 @@ Writes benchmarks/results/expert_rates.json and .md (machine and versions includ
 
     python benchmarks/expert_rates.py                  # 50 episodes per scenario
     python benchmarks/expert_rates.py --episodes 8 --scenarios spatial_1_level_I
-    python benchmarks/expert_rates.py --episodes 20 --chunk 2    # the 2-core CPU
+    python benchmarks/expert_rates.py --episodes 20              # the 2-core CPU
+    python benchmarks/expert_rates.py --slots 50                  # a GPU: all at once
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -23,59 +23,44 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import mujoco
-import numpy as np
 
 import jaxsafe.scenes as scenes  # sets XLA's CPU fast-math flags before JAX starts
-from jaxsafe.scenes import experts
+from jaxsafe.scenes import experts, pool
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import write_results  # noqa: E402
 
 
-def _stack(trees):
-    return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
-
-
-def run(envs, episodes: int, aware: bool, obstacle_free: bool, chunk: int = 0) -> dict:
+def run(envs, episodes: int, aware: bool, obstacle_free: bool, slots: int = 2) -> dict:
     """Rolls the expert out on `episodes` seeded episodes of every env; per-env arrays.
 
-    chunk > 0 runs `chunk` envs per call (one compilation: every call has the same shapes;
-    the last chunk is padded with repeats and trimmed): on the 2-core CPU, MJX batches of
-    a few hundred worlds stalled in XLA's CPU runtime."""
-    base = envs[0]
-    arrays = _stack([e.model_arrays for e in envs])
-    params = _stack([e.params for e in envs])
+    An episode pool (`jaxsafe.scenes.pool`): `slots` worlds per scenario run its episodes
+    back to back, 50 control steps per call of one compiled program (on the 2-core CPU,
+    MJX batches of a few hundred worlds stalled in XLA's CPU runtime)."""
 
-    def one(arr, par, episode):
-        env = dataclasses.replace(base, model_arrays=arr, params=par)
-        key = jax.random.fold_in(jax.random.PRNGKey(par.seed), episode)
+    def begin(env, ctx, episode):
+        key = jax.random.fold_in(jax.random.PRNGKey(env.params.seed), episode)  # as reset
         state = env.reset_from_key(key, obstacle_free)
-        expert = experts.init(env, state, aware)
+        return state, experts.init(env, state, aware)
 
-        def body(carry):
-            s, x = carry
-            a, x = experts.act(env, s, x)
-            return env.step(s, a), x
+    def segment(env, ctx, carry, episode):
+        def body(c, _):
+            s, x = c
+            a, x_new = experts.act(env, s, x)
+            live = ~s.done
+            x_new = jax.tree.map(lambda n, o: jnp.where(live, n, o), x_new, x)
+            return (env.step(s, a), x_new), {"live": live}
 
-        state, _ = jax.lax.while_loop(lambda c: ~c[0].done, body, (state, expert))
-        return {
-            "success": state.success,
-            "collided": state.collided,
-            "contact": state.robot_contact,
-            "steps": state.steps,
-        }
+        return jax.lax.scan(body, carry, None, length=50)
 
-    fn = jax.jit(jax.vmap(jax.vmap(one, (None, None, 0)), (0, 0, None)))
-    n = len(envs)
-    size = chunk if 0 < chunk < n else n
-    parts = []
-    for start in range(0, n, size):
-        idx = jnp.asarray([min(i, n - 1) for i in range(start, start + size)])
-        take = lambda x, idx=idx: x[idx]  # noqa: E731
-        out = fn(jax.tree.map(take, arrays), jax.tree.map(take, params), jnp.arange(episodes))
-        parts.append({k: np.asarray(v)[: n - start] for k, v in out.items()})
-        print(f"  {min(start + size, n)}/{n} scenarios", flush=True)
-    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    label = ("aware" if aware else "unaware") + (", obstacle-free" if obstacle_free else "")
+    out, _ = pool.run(envs, episodes, begin, segment, slots=slots, desc=f"expert ({label})")
+    return {
+        "success": out["success"],
+        "collided": out["collided"],
+        "contact": out["robot_contact"],
+        "steps": out["steps"],
+    }
 
 
 def main() -> None:
@@ -84,7 +69,7 @@ def main() -> None:
     parser.add_argument("--scenarios", nargs="*", default=None)
     parser.add_argument("--out", default="benchmarks/results/expert_rates")
     parser.add_argument(
-        "--chunk", type=int, default=0, help="scenarios per call (0: all at once, e.g. a GPU)"
+        "--slots", type=int, default=2, help="worlds per scenario in the pool (more on a GPU)"
     )
     args = parser.parse_args()
     names = args.scenarios or list(scenes.scenarios())
@@ -98,7 +83,7 @@ def main() -> None:
     )
     for label, aware, free, which in runs:
         t0 = time.perf_counter()
-        out = run([envs[i] for i in which], args.episodes, aware, free, args.chunk)
+        out = run([envs[i] for i in which], args.episodes, aware, free, args.slots)
         timings[label] = time.perf_counter() - t0
         for j, i in enumerate(which):
             key = names[i].rsplit("_level_", 1)[0] if free else names[i]

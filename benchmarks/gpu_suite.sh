@@ -15,5 +15,5 @@ timeout 150 python3 benchmarks/sampler_throughput.py --batch-sizes 1 1024 8192 \
   --methods none trajectory trajectory_full --tag gpu --out "$out" 2>&1 | tail -12
 timeout 80 python3 benchmarks/mjx_scene_throughput.py --batch-sizes 1 256 4096 \
   --out "$out/mjx_scene_throughput_gpu" 2>&1 | grep -v warp | tail -8
-timeout 150 python3 benchmarks/expert_rates.py --out "$out/expert_rates_gpu" 2>&1 | grep -v warp | tail -40
+timeout 150 python3 benchmarks/expert_rates.py --slots 25 --out "$out/expert_rates_gpu" 2>&1 | grep -v warp | tail -40
 ls -l "$out"
