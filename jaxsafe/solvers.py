@@ -422,13 +422,13 @@ def _iterate(step, state, opts):
     iterate that passes (one step for an already safe chunk); under vmap the loop runs
     until every lane has stopped, with finished lanes frozen by the batching rule.
     `diff="unrolled"` needs reverse-mode through the iterations: a `scan` of the budget
-    with finished lanes frozen by hand, which gives the same iterates.
+    whose finished steps are a `cond` (skipped unbatched; under vmap a select that freezes
+    the finished lanes), which gives the same iterates.
     """
     if opts.diff == "unrolled":
 
         def frozen(s, _):
-            new = step(s)
-            return jax.tree_util.tree_map(lambda n, o: jnp.where(s.done, o, n), new, s), None
+            return jax.lax.cond(s.done, lambda t: t, step, s), None
 
         state, _ = jax.lax.scan(frozen, state, None, length=opts.max_iters)
         return state
