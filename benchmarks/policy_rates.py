@@ -31,7 +31,7 @@ def main() -> None:
     parser.add_argument("--execute", type=int, default=5, help="actions executed per chunk")
     parser.add_argument("--weights", default=None, help="checkpoint (default: the shipped one)")
     parser.add_argument("--seed", type=int, default=0, help="sampler noise seed")
-    parser.add_argument("--per-call", type=int, default=1, help="episodes per scenario per batch")
+    parser.add_argument("--slots", type=int, default=2, help="worlds per scenario in the pool")
     parser.add_argument("--name", default="policy_rates")
     args = parser.parse_args()
     policy = trained.load(args.weights) if args.weights else trained.load_default()
@@ -45,6 +45,7 @@ def main() -> None:
         [True] * len(free_names) + [False] * len(level2),
         jax.random.PRNGKey(args.seed),
         execute=args.execute,
+        slots=args.slots,
     )
     seconds = time.perf_counter() - start
     n = len(trained.TASKS)

@@ -81,6 +81,22 @@ def test_all_scenarios_have_50_valid_seeded_initial_states():
                 np.linalg.norm(p.obj_half[first, :2]) + np.linalg.norm(p.obs_half[:2]) + 0.045
             )
             assert np.all(gap[:, first] <= bound + 1e-5), name
+        # Objects on the table start clear of every fixture's footprint (an overlap makes
+        # the contact throw the object aside at the first step).
+        p = env.params
+        fix = np.asarray(states.layout)  # (50, N_FIX, 2)
+        for o in range(env.num_objects):
+            if int(p.obj_on[o]) >= 0:
+                continue
+            adr = env.index.object_qadr[o]
+            quat = np.asarray(states.data.qpos[:, adr + 3 : adr + 7])  # pure yaw: (w, 0, 0, z)
+            yaw = 2 * np.arctan2(quat[:, 3], quat[:, 0])
+            c, sn = np.abs(np.cos(yaw)), np.abs(np.sin(yaw))
+            hx, hy = float(p.obj_half[o, 0]), float(p.obj_half[o, 1])
+            half = np.stack([c * hx + sn * hy, sn * hx + c * hy], axis=1)  # yawed box's AABB
+            for f in np.nonzero(np.asarray(p.fix_used))[0]:
+                sep = np.abs(objs[:, o, :2] - fix[:, f]) - np.asarray(p.fix_half[f, :2]) - half
+                assert np.all(sep.max(axis=1) > 0.0), (name, o, f, sep.max(axis=1).min())
         parked = np.asarray(env.obstacle_pos(env.reset(0, obstacle_free=True)))
         np.testing.assert_allclose(parked[:2], tt.PARK)
 

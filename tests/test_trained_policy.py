@@ -235,3 +235,22 @@ def test_fit_is_reproducible():
     b, _ = trained.fit(data, config, seed=5, progress=False, log_every=20)
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
         assert np.array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_episodes_become_chunks_padded_with_the_finished_action():
+    # Row t of an episode is its observation t with actions t..t+H-1, past the end the
+    # finished expert's action (zero motion, gripper open).
+    acts = np.arange(3 * D, dtype=np.float32).reshape(3, D)
+    obs = np.arange(3 * trained.OBS_DIM, dtype=np.float32).reshape(3, trained.OBS_DIM)
+    data = trained.episodes_to_dataset([(obs, acts, 4, 7), (obs[:1], acts[:1], 2, 9)])
+    done = np.asarray([0, 0, 0, 0, 0, 0, -1], np.float32)
+    assert data.chunks.shape == (4, H, D) and data.obs.shape == (4, trained.OBS_DIM)
+    np.testing.assert_array_equal(data.chunks[0, :3], acts)
+    np.testing.assert_array_equal(data.chunks[0, 3:], np.tile(done, (H - 3, 1)))
+    np.testing.assert_array_equal(data.chunks[2, 0], acts[2])
+    np.testing.assert_array_equal(data.chunks[2, 1:], np.tile(done, (H - 1, 1)))
+    np.testing.assert_array_equal(data.obs[3], obs[0])
+    np.testing.assert_array_equal(data.task, [4, 4, 4, 2])
+    np.testing.assert_array_equal(data.episode, [7, 7, 7, 9])
+    with pytest.raises(ValueError, match="no successful episode"):
+        trained.episodes_to_dataset([])

@@ -28,20 +28,26 @@ state-based policies see it):
 
 from __future__ import annotations
 
-import dataclasses
-import json
-import math
-import time
-from collections.abc import Sequence
-from pathlib import Path
-from typing import Any, NamedTuple
+# collect and rollout run MJX: XLA's CPU fast-math flags must be set before JAX starts
+# (`jaxsafe._xla_flags`), and loading a policy already starts it.
+from jaxsafe import _xla_flags
 
-import jax
-import jax.numpy as jnp
-import numpy as np
-import optax
+_xla_flags.enable_cpu_fast_math()
 
-from jaxsafe.dynamics.normalize import QuantileNormalizer
+import dataclasses  # noqa: E402
+import json  # noqa: E402
+import math  # noqa: E402
+import time  # noqa: E402
+from collections.abc import Sequence  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Any, NamedTuple  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import optax  # noqa: E402
+
+from jaxsafe.dynamics.normalize import QuantileNormalizer  # noqa: E402
 
 __all__ = [
     "TASKS",
@@ -57,6 +63,7 @@ __all__ = [
     "network",
     "flow_matching_loss",
     "collect",
+    "episodes_to_dataset",
     "fit",
     "train",
     "save",
@@ -75,11 +82,13 @@ OBS_DIM = 3 + 6 + 1 + 1 + 1 + 2 * N_OBJ * 3 + 3 * N_GOAL * 3 + 3 + 1 + N_GOAL + 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "tabletop_flow"
 _FORMAT = "jaxsafe.trained_policy/1"
 _MIN_HALF_RANGE = 0.01  # floor of (q99 - q01) / 2: rotation dims are constant in the data
-# Episodes per task in one compiled call (a progress-bar tick). On this shared 2-core CPU
-# (jax 0.10.2) vmapped MJX programs of 32 to 320 worlds hung inside XLA's runtime with its
-# default threading (every thread idle, the result never ready); with
-# --xla_cpu_multi_thread_eigen=false and the process pinned to one core they ran (README).
-_EPISODES_PER_CALL = 2
+# Worlds per task in one compiled call. On this shared 2-core CPU (jax 0.10.2) vmapped
+# MJX programs of 32 to 320 worlds hung inside XLA's runtime with its default threading
+# (every thread idle, the result never ready); with --xla_cpu_multi_thread_eigen=false and
+# the process pinned to one core they ran (README). 2 x 16 tasks = 32 worlds ran.
+_SLOTS_PER_TASK = 2
+_BLOCK_STEPS = 50  # control steps between restarts of the worlds whose episode ended
+_GLITCH_CLEAR = 0.05  # metres from every grasp point (attach radius 0.025) for a glitch
 _DONE_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)  # the finished expert's action
 
 
@@ -157,16 +166,19 @@ class TrainConfig:
       action_noise: max std of the Gaussian noise added to the expert's executed
         translation actions (per episode uniform in [0, action_noise]; labels stay clean),
         so the data shows recoveries from small drifts (DART-style).
+      grip_glitch: per-step rate of a spurious 3-8 step gripper close away from the
+        objects (see `collect`), so the data shows the expert reopening it.
       width, depth: the residual MLP (depth blocks of width units).
       steps, batch_size, learning_rate, warmup: optax AdamW with warmup + cosine decay.
       weight_decay: AdamW's.
     """
 
-    episodes_per_task: int = 8
-    action_noise: float = 0.15
+    episodes_per_task: int = 32
+    action_noise: float = 0.3
+    grip_glitch: float = 0.02
     width: int = 384
     depth: int = 4
-    steps: int = 6000
+    steps: int = 20000
     batch_size: int = 256
     learning_rate: float = 1e-3
     warmup: int = 500
@@ -324,103 +336,123 @@ def collect(
     action_noise: float = 0.0,
     tasks: Sequence[str] = TASKS,
     progress: bool = True,
+    *,
+    grip_glitch: float = 0.0,
+    slots_per_task: int = _SLOTS_PER_TASK,
+    block: int = _BLOCK_STEPS,
 ) -> tuple[Dataset, dict]:
     """Rolls the obstacle-unaware expert out in obstacle-free episodes of `tasks`.
 
-    One compiled program, vmapped over tasks x episodes, stepped from Python (one call per
-    control step, so the loop ends when every episode has). Initial states come from keys
-    derived from `seed` (not the benchmark's seeded episodes 0..49). Only successful
-    episodes are kept. Returns the dataset and a summary (episodes, success, seconds).
-    """
-    from tqdm.auto import tqdm
+    A pool (`jaxsafe.scenes.pool`) of `slots_per_task` worlds per task runs episodes back
+    to back, `block` control steps per compiled call (one program vmapped over tasks x
+    slots in MJX), so no world idles until the slowest episode of a batch ends (that cost
+    4x the simulated steps when every episode of a batch ran to the longest). Initial
+    states come from keys derived from `seed` (not the benchmark's seeded episodes
+    0..49). Only successful episodes are kept.
 
-    from jaxsafe.scenes import experts
+    Perturbations (DART-style: the labels are always the clean expert action): per episode
+    a translation noise std uniform in [0, action_noise], and with `grip_glitch` > 0 the
+    gripper is closed for 3-8 steps at a rate of grip_glitch per step while the expert
+    wants it open, holds nothing and is 5 cm or more from every grasp point, so the data
+    shows the expert reopening a closed, empty gripper (the shipped policy's commonest
+    failure before: closing short of the object, a state no clean demonstration has).
+    Returns the dataset and a summary (episodes, success, simulated steps, seconds).
+    """
+    from jaxsafe.scenes import experts, pool
+    from jaxsafe.scenes import tabletop as tt
 
     start = time.perf_counter()
     envs = _task_envs(tasks)
-    base = envs[0]
-    arrays = _stack([e.model_arrays for e in envs])
-    params = _stack([e.params for e in envs])
     task_ids = jnp.asarray([TASKS.index(t) for t in tasks], jnp.int32)
-    n_t, n_e = len(tasks), episodes_per_task
+    # Not the benchmark's episodes (those are keyed by fold_in(PRNGKey(params.seed), e)).
     root = jax.random.fold_in(jax.random.PRNGKey(seed), 0x7A11)
-    ep_keys = jax.random.split(root, n_t * n_e).reshape(n_t, n_e, -1)
-    sigmas = jax.random.uniform(jax.random.fold_in(root, 1), (n_t, n_e), maxval=action_noise)
 
-    def env_of(arr, par):
-        return dataclasses.replace(base, model_arrays=arr, params=par)
-
-    limit = max(e.step_limit for e in envs)
-
-    def episode(arr, par, task, key, sigma):
-        env = env_of(arr, par)
+    def begin(env, task, episode):
+        key = jax.random.fold_in(jax.random.fold_in(root, env.params.seed), episode)
         state = env.reset_from_key(key, True)
-        expert = experts.init(env, state, False)
         dtype = state.data.qpos.dtype
-        bufs = (jnp.zeros((limit, OBS_DIM), dtype), jnp.zeros((limit, ACTION_DIM), dtype))
+        sigma = jax.random.uniform(jax.random.fold_in(key, 1), (), dtype, 0.0, action_noise)
+        return state, experts.init(env, state, False), key, sigma, jnp.int32(0)
 
-        def body(carry):
-            s, x, (obs_buf, act_buf) = carry
-            a, x = experts.act(env, s, x)
-            obs_buf = obs_buf.at[s.steps].set(observation(env, s, task))
-            act_buf = act_buf.at[s.steps].set(a)
-            noise = sigma * jax.random.normal(jax.random.fold_in(key, s.steps), (3,), a.dtype)
-            return env.step(s, a.at[:3].add(noise)), x, (obs_buf, act_buf)
+    def segment(env, task, carry, episode):
+        def body(c, _):
+            s, x, key, sigma, glitch = c
+            a, x_new = experts.act(env, s, x)
+            k_n, k_g, k_l = jax.random.split(jax.random.fold_in(key, s.steps + 2), 3)
+            noise = sigma * jax.random.normal(k_n, (3,), a.dtype)
+            glitch = jnp.where(
+                (glitch <= 0) & (jax.random.uniform(k_g) < grip_glitch),
+                jax.random.randint(k_l, (), 3, 9),
+                glitch - 1,
+            )
+            # Only a close while the expert wants open, clear of every object: a grasp or
+            # a drop by the glitch would move the objects off the expert's fixed plan.
+            grasp = tt.grasp_points(env.params, env.index, s)
+            far = jnp.min(jnp.linalg.norm(grasp - env.tcp(s), axis=1)) > _GLITCH_CLEAR
+            flip = (glitch > 0) & (a[6] < 0) & (s.attached < 0) & far
+            executed = a.at[:3].add(noise).at[6].set(jnp.where(flip, 1.0, a[6]))
+            live = ~s.done
+            row = {"obs": observation(env, s, task), "action": a, "live": live}
+            x_new = jax.tree.map(lambda n, o: jnp.where(live, n, o), x_new, x)
+            return (env.step(s, executed), x_new, key, sigma, glitch), row
 
-        state, _, (obs_buf, act_buf) = jax.lax.while_loop(
-            lambda c: ~c[0].done, body, (state, expert, bufs)
-        )
-        return obs_buf, act_buf, state.steps, state.success
+        return jax.lax.scan(body, carry, None, length=block)
 
-    inner = jax.vmap(episode, (None, None, None, 0, 0))
-    run_block = jax.jit(jax.vmap(inner, (0, 0, 0, 0, 0)))
-    per_block = min(n_e, _EPISODES_PER_CALL)
-    outs = []
-    bar = tqdm(
-        range(0, n_e, per_block),
+    outcomes, rows = pool.run(
+        envs,
+        episodes_per_task,
+        begin,
+        segment,
+        context=task_ids,
+        slots=slots_per_task,
+        keep_rows=True,
+        progress=progress,
         desc="expert demonstrations (MJX)",
-        unit="block",
-        disable=not progress,
     )
-    for first in bar:
-        sl = slice(first, first + per_block)
-        keys, sig = ep_keys[:, sl], sigmas[:, sl]
-        pad = per_block - keys.shape[1]  # the last block keeps the compiled shape
-        if pad:
-            keys = jnp.concatenate([keys, keys[:, :pad]], axis=1)
-            sig = jnp.concatenate([sig, sig[:, :pad]], axis=1)
-        out = run_block(arrays, params, task_ids, keys, sig)
-        outs.append([np.asarray(o)[:, : per_block - pad] for o in out])
-    bar.close()
-    obs_arr, act_arr, steps, success = (np.concatenate(o, axis=1) for o in zip(*outs, strict=True))
-    done_pad = np.broadcast_to(np.asarray(_DONE_ACTION, act_arr.dtype), (HORIZON - 1, ACTION_DIM))
+    success = outcomes["success"]
+    episodes = [
+        (rows[(i, e)]["obs"], rows[(i, e)]["action"], int(task_ids[i]), i * episodes_per_task + e)
+        for i in range(len(tasks))
+        for e in range(episodes_per_task)
+        if success[i, e]
+    ]
+    data = episodes_to_dataset(episodes)
+    summary = {
+        "episodes": int(success.size),
+        "successful_episodes": int(success.sum()),
+        "expert_success_per_task": {t: float(success[i].mean()) for i, t in enumerate(tasks)},
+        "samples": int(data.obs.shape[0]),
+        "control_steps_simulated": int(outcomes["steps"].sum()),
+        "seconds": time.perf_counter() - start,
+    }
+    return data, summary
+
+
+def episodes_to_dataset(episodes) -> Dataset:
+    """Training rows from whole episodes: each step's observation with the expert's next H
+    actions, padded past the episode's end with the finished expert's action.
+
+    Args:
+      episodes: iterable of (obs (n, O), actions (n, d), task id, episode id).
+    """
+    done_pad = np.broadcast_to(np.asarray(_DONE_ACTION, np.float32), (HORIZON - 1, ACTION_DIM))
     rows_obs, rows_chunk, rows_task, rows_ep = [], [], [], []
-    for i in range(n_t):
-        for e in range(n_e):
-            if not success[i, e]:
-                continue
-            n = int(steps[i, e])
-            acts = np.concatenate([act_arr[i, e, :n], done_pad])
-            windows = np.lib.stride_tricks.sliding_window_view(acts, (HORIZON, ACTION_DIM))
-            rows_chunk.append(windows[:n, 0])
-            rows_obs.append(obs_arr[i, e, :n])
-            rows_task.append(np.full(n, TASKS.index(tasks[i]), np.int32))
-            rows_ep.append(np.full(n, i * n_e + e, np.int32))
-    data = Dataset(
+    for obs, acts, task, ep in episodes:
+        n = obs.shape[0]
+        padded = np.concatenate([np.asarray(acts, np.float32), done_pad])
+        windows = np.lib.stride_tricks.sliding_window_view(padded, (HORIZON, ACTION_DIM))
+        rows_chunk.append(windows[:n, 0])
+        rows_obs.append(obs)
+        rows_task.append(np.full(n, task, np.int32))
+        rows_ep.append(np.full(n, ep, np.int32))
+    if not rows_obs:
+        raise ValueError("no successful episode to train on")
+    return Dataset(
         obs=np.concatenate(rows_obs).astype(np.float32),
         chunks=np.concatenate(rows_chunk).astype(np.float32),
         task=np.concatenate(rows_task),
         episode=np.concatenate(rows_ep),
     )
-    summary = {
-        "episodes": n_t * n_e,
-        "successful_episodes": int(success.sum()),
-        "expert_success_per_task": {t: float(success[i].mean()) for i, t in enumerate(tasks)},
-        "samples": int(data.obs.shape[0]),
-        "control_steps_simulated": int(steps.sum()),
-        "seconds": time.perf_counter() - start,
-    }
-    return data, summary
 
 
 # ----------------------------------------------------------------------------- training
@@ -527,7 +559,13 @@ def train(
 
     config = config or TrainConfig()
     start = time.perf_counter()
-    data, summary = collect(seed, config.episodes_per_task, config.action_noise, progress=progress)
+    data, summary = collect(
+        seed,
+        config.episodes_per_task,
+        config.action_noise,
+        progress=progress,
+        grip_glitch=config.grip_glitch,
+    )
     policy, log = fit(data, config, seed, progress=progress)
     meta = {
         "format": _FORMAT,
@@ -643,92 +681,74 @@ def rollout(
     num_steps: int = 10,
     method: str = "none",
     config: Any = None,
-    episodes_per_call: int = 1,
+    slots: int = _SLOTS_PER_TASK,
     progress: bool = True,
 ) -> dict[str, np.ndarray]:
-    """Closed-loop episodes of the policy through `jaxsafe.sample`, vmapped over scenarios
-    x episodes (the benchmark's seeded episodes 0..episodes-1).
+    """Closed-loop episodes of the policy through `jaxsafe.sample` (the benchmark's seeded
+    episodes 0..episodes-1 of every scenario), in an episode pool (`jaxsafe.scenes.pool`:
+    `slots` worlds per scenario, one compiled program for all scenarios).
 
     `obstacle_free` is one flag or one per scenario (so obstacle-free and obstacle runs
     share one compiled program and one call).
 
     Every `execute` control steps a chunk is drawn (num_steps Euler steps, `method`;
     obstacles from the scene, single-integrator predictor through the policy's
-    normaliser), un-normalised and its first `execute` actions run. Returns per
+    normaliser), un-normalised and its first `execute` actions run. The sampler's noise for
+    chunk r of episode e of a scenario is keyed by (key, scenario seed, e, r). Returns per
     (scenario, episode) arrays: success, collided, robot_contact, steps.
-    `episodes_per_call` episodes of every scenario run in one batch (one compiled program;
-    see `_EPISODES_PER_CALL` on why batches stay small on the CPU).
     """
-    from tqdm.auto import tqdm
-
     import jaxsafe
     import jaxsafe.scenes as scenes
+    from jaxsafe.scenes import pool
 
+    if not 1 <= execute <= HORIZON:
+        raise ValueError(f"execute must be in 1..{HORIZON}; got {execute}")
     envs = [scenes.make(n) for n in scenario_names]
-    base = envs[0]
-    arrays = _stack([e.model_arrays for e in envs])
-    params = _stack([e.params for e in envs])
     tasks = jnp.asarray([task_index(n) for n in scenario_names], jnp.int32)
+    free = jnp.asarray(np.broadcast_to(np.asarray(obstacle_free, bool), (len(envs),)))
     config = config or jaxsafe.SafetyConfig()
     predictor = jaxsafe.SingleIntegrator(normalizer=policy.normalizer)
+    chunks_per_segment = max(1, _BLOCK_STEPS // execute)
 
-    def env_of(arr, par):
-        return dataclasses.replace(base, model_arrays=arr, params=par)
+    def begin(env, ctx, episode):
+        _, is_free = ctx
+        ep_key = jax.random.fold_in(jax.random.PRNGKey(env.params.seed), episode)  # as reset
+        noise_key = jax.random.fold_in(jax.random.fold_in(key, env.params.seed), episode)
+        return env.reset_from_key(ep_key, is_free), noise_key, jnp.int32(0)
 
-    def reset_one(arr, par, free, episode):
-        key = jax.random.fold_in(jax.random.PRNGKey(par.seed), episode)  # as Tabletop.reset
-        return env_of(arr, par).reset_from_key(key, free)
+    def segment(env, ctx, carry, episode):
+        task, _ = ctx
 
-    def chunk_one(pol, arr, par, task, state, key):
-        env = env_of(arr, par)
-        obs = observation(env, state, task)
-        draw = jaxsafe.sample(
-            pol,
-            key,
-            obs,
-            env.tcp(state),
-            env.obstacle_spheres(state),
-            config,
-            predictor,
-            method=method,
-            num_steps=num_steps,
-            horizon=HORIZON,
-            action_dim=ACTION_DIM,
-        )
-        actions = pol.normalizer.unnormalize(draw.actions)
+        def one_chunk(c, _):
+            state, noise_key, r = c
+            draw = jaxsafe.sample(
+                policy,
+                jax.random.fold_in(noise_key, r),
+                observation(env, state, task),
+                env.tcp(state),
+                env.obstacle_spheres(state),
+                config,
+                predictor,
+                method=method,
+                num_steps=num_steps,
+                horizon=HORIZON,
+                action_dim=ACTION_DIM,
+            )
+            actions = policy.normalizer.unnormalize(draw.actions)
+            live = ~state.done
+            state, _ = jax.lax.scan(lambda s, a: (env.step(s, a), None), state, actions[:execute])
+            return (state, noise_key, r + 1), {"live": live}
 
-        def body(s, a):
-            nxt = env.step(s, a)
-            return jax.tree.map(lambda n, o: jnp.where(s.done, o, n), nxt, s), None
+        return jax.lax.scan(one_chunk, carry, None, length=chunks_per_segment)
 
-        state, _ = jax.lax.scan(body, state, actions[:execute])
-        return state
-
-    reset_fn = jax.jit(jax.vmap(jax.vmap(reset_one, (None, None, None, 0)), (0, 0, 0, None)))
-    inner = jax.vmap(chunk_one, (None, None, None, None, 0, 0))
-    chunk_fn = jax.jit(jax.vmap(inner, (None, 0, 0, 0, 0, 0)))
-    free = jnp.asarray(np.broadcast_to(np.asarray(obstacle_free, bool), (len(scenario_names),)))
-    limit = max(e.step_limit for e in envs)
-    n_s = len(scenario_names)
-    per_call = max(1, min(episodes, episodes_per_call))
-    results = []
-    bar = tqdm(total=episodes, desc="policy episodes per scenario", disable=not progress)
-    for first in range(0, episodes, per_call):
-        eps = jnp.arange(first, first + per_call)  # the last call may run a few extra
-        state = reset_fn(arrays, params, free, eps)
-        for r in range(math.ceil(limit / execute)):
-            keys = jax.random.split(jax.random.fold_in(key, first * 100_003 + r), n_s * per_call)
-            state = chunk_fn(policy, arrays, params, tasks, state, keys.reshape(n_s, per_call, -1))
-            if not np.asarray(~state.done).any():
-                break
-        results.append(
-            {
-                "success": np.asarray(state.success),
-                "collided": np.asarray(state.collided),
-                "robot_contact": np.asarray(state.robot_contact),
-                "steps": np.asarray(state.steps),
-            }
-        )
-        bar.update(min(per_call, episodes - first))
-    bar.close()
-    return {k: np.concatenate([r[k] for r in results], 1)[:, :episodes] for k in results[0]}
+    outcomes, _ = pool.run(
+        envs,
+        episodes,
+        begin,
+        segment,
+        context=(tasks, free),
+        slots=slots,
+        progress=progress,
+        desc="policy episodes",
+    )
+    return outcomes

@@ -48,9 +48,12 @@ def _tasks() -> list[dict]:
     bowl_plate = "Pick up the black bowl {} and place it on the plate"
     goal_scene = dict(
         fixtures=("drawer_cabinet", "stove", "plate"),
-        fixture_xy=((0.10, 0.20), (0.08, -0.20), (-0.16, -0.16)),
+        # Spread so that the jittered bowl fits between them (at (0.10, 0.20), (0.08,
+        # -0.20), (-0.16, -0.16) and the bowl at (-0.05, 0) a random draw overlapped the
+        # cabinet or the plate in 11-20 of 50 episodes).
+        fixture_xy=((0.10, 0.25), (0.08, -0.23), (-0.20, -0.17)),
         objects=("black_bowl",),
-        object_xy=((-0.05, 0.0),),
+        object_xy=((0.0, 0.0),),
         object_on=(-1,),
     )
     return [

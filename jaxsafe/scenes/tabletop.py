@@ -74,6 +74,8 @@ GRASP_RADIUS = 0.025  # metres between TCP and grasp point for attach-on-close
 DRAWER_TRAVEL = 0.16  # metres a drawer slides out
 PARK = (0.9, 0.9)  # where the obstacle waits in obstacle-free episodes (out of reach)
 SETTLE_STEPS = 2  # control steps before the obstacle reference is taken
+_LAYOUT_TRIES = 8  # random placements tried per object before the nominal one
+_LAYOUT_GAP = 0.01  # metres between an object's footprint and a fixture's or object's
 N_OBJ, N_FIX, N_GOAL = 2, 3, 2  # slots every scene has
 ON, IN, RIGHT_OF, IN_DRAWER = 0, 1, 2, 3  # goal relation codes
 _RELATIONS = {"on": ON, "in": IN, "right_of": RIGHT_OF, "in_drawer": IN_DRAWER}
@@ -565,18 +567,44 @@ def sample_layout(p: Params, key: jax.Array, obstacle_free: jax.Array):
     kf, ko, kyaw, kobs = jax.random.split(key, 4)
     used_f = p.fix_used[:, None]
     fix = p.fix_xy + used_f * jax.random.uniform(kf, (N_FIX, 2), minval=-p.jitter, maxval=p.jitter)
-    noise = jax.random.uniform(ko, (N_OBJ, 2), minval=-p.jitter, maxval=p.jitter)
+    # _LAYOUT_TRIES candidate placements per object, then the nominal one: the first whose
+    # footprint is clear of every fixture and of the objects placed before it. (One draw
+    # alone overlapped the drawer cabinet in about 1 of 8 goal-suite episodes: the contact
+    # then threw the bowl aside at the first step, before the expert's plan was made.)
+    noise = jax.random.uniform(ko, (_LAYOUT_TRIES, N_OBJ, 2), minval=-p.jitter, maxval=p.jitter)
+    noise = jnp.concatenate([noise, jnp.zeros((1, N_OBJ, 2), noise.dtype)])
+    yaw = jax.random.uniform(kyaw, (N_OBJ,), minval=-0.3, maxval=0.3) * p.obj_used
     on = jnp.clip(p.obj_on, 0, N_FIX - 1)
     inner = p.fix_inner[on]
     on_fix = p.obj_on >= 0
-    xy = jnp.where(
-        on_fix[:, None],
-        fix[on] + jnp.clip(0.3 * noise, -inner, inner),
-        p.obj_xy + noise * p.obj_used[:, None],
+    fix_half = jnp.where(used_f, p.fix_half[:, :2], 0.0)
+    # The yawed object's axis-aligned half-extents.
+    c, s_ = jnp.abs(jnp.cos(yaw)), jnp.abs(jnp.sin(yaw))
+    obj_half = jnp.stack(
+        [
+            c * p.obj_half[:, 0] + s_ * p.obj_half[:, 1],
+            s_ * p.obj_half[:, 0] + c * p.obj_half[:, 1],
+        ],
+        axis=1,
     )
+    xy = []
+    for i in range(N_OBJ):
+        cand = jnp.where(
+            on_fix[i],
+            fix[on[i]] + jnp.clip(0.3 * noise[:, i], -inner[i], inner[i]),
+            p.obj_xy[i] + noise[:, i] * p.obj_used[i],
+        )  # (T + 1, 2)
+        others = [(fix, fix_half)] + [(xy[j][None], obj_half[j][None]) for j in range(i)]
+        clear = jnp.ones(cand.shape[0], bool)
+        for centres, halves in others:
+            sep = jnp.abs(cand[:, None, :] - centres[None]) - halves[None] - obj_half[i]
+            clear &= jnp.all(jnp.max(sep, axis=-1) >= _LAYOUT_GAP, axis=-1)
+        clear = clear | on_fix[i] | ~p.obj_used[i]
+        clear = clear.at[-1].set(True)  # the nominal placement is the fallback
+        xy.append(cand[jnp.argmax(clear)])
+    xy = jnp.stack(xy)
     z = jnp.where(on_fix, p.fix_top[on], 0.0) + p.obj_half[:, 2]
     obj = jnp.concatenate([xy, z[:, None]], axis=1)
-    yaw = jax.random.uniform(kyaw, (N_OBJ,), minval=-0.3, maxval=0.3) * p.obj_used
     obs_xy = jnp.where(obstacle_free, jnp.asarray(PARK), _place_obstacle(p, kobs, fix, obj))
     obs = jnp.concatenate([obs_xy, p.obs_half[2:]])
     return fix, obj, yaw, obs
