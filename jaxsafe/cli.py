@@ -110,9 +110,34 @@ def _sensitivity(args) -> None:
     print(f"\nFigure written to {out}")
 
 
+def _serial_cpu() -> str:
+    """Runs XLA's CPU work on one core with Eigen's threading off, before JAX starts.
+
+    On the 2-core CPU this was developed on (jax 0.10.2), vmapped MJX programs of 32 or
+    more worlds hung at random inside XLA's CPU runtime with its default threading (every
+    thread idle, the result never ready; also with Eigen's threading off alone); pinned to
+    one core they always ran. Leaves a user's own XLA_FLAGS alone. Returns what it did.
+    """
+    import os
+
+    from jaxsafe import _xla_flags
+
+    if _xla_flags.backend_initialised() or not hasattr(os, "sched_setaffinity"):
+        return "left XLA's threading as it was (JAX already started)"
+    if "XLA_FLAGS" not in os.environ:
+        os.environ["XLA_FLAGS"] = (
+            _xla_flags.CPU_FAST_MATH_FLAGS + " --xla_cpu_multi_thread_eigen=false"
+        )
+    core = min(os.sched_getaffinity(0))
+    os.sched_setaffinity(0, {core})
+    return f"XLA on CPU core {core} only (--all-cores to use every core)"
+
+
 def _train(args) -> None:
     import dataclasses
 
+    if not args.all_cores:
+        print(_serial_cpu(), flush=True)
     from jaxsafe.policies import trained
 
     config = trained.TrainConfig()
@@ -153,6 +178,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     train.add_argument("--out", default="tabletop_flow", help="checkpoint path (no suffix)")
     train.add_argument("--episodes", type=int, default=None, help="demonstrations per task")
     train.add_argument("--steps", type=int, default=None, help="optimiser steps")
+    train.add_argument(
+        "--all-cores",
+        action="store_true",
+        help="keep XLA's default CPU threading (it hung MJX batches on a 2-core CPU; on a "
+        "GPU the pinning only slows the host side)",
+    )
     args = parser.parse_args(argv)
     if args.command == "demo":
         if args.episodes < 1:

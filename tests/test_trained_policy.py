@@ -254,3 +254,25 @@ def test_episodes_become_chunks_padded_with_the_finished_action():
     np.testing.assert_array_equal(data.episode, [7, 7, 7, 9])
     with pytest.raises(ValueError, match="no successful episode"):
         trained.episodes_to_dataset([])
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "sched_setaffinity"), reason="Linux only")
+def test_train_cli_runs_xla_serially_unless_told():
+    # `jaxsafe train` pins XLA's CPU work to one core with Eigen's threading off before JAX
+    # starts (the workaround for the MJX hangs in the README); a user's XLA_FLAGS stay.
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import os; from jaxsafe import cli; print(cli._serial_cpu()); "
+        "print(len(os.sched_getaffinity(0))); print(os.environ.get('XLA_FLAGS'))"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    lines = out.stdout.strip().splitlines()
+    assert "only" in lines[0] and lines[1] == "1", out
+    assert "--xla_cpu_multi_thread_eigen=false" in lines[2] and "fast_math=true" in lines[2]
+    env["XLA_FLAGS"] = "--xla_cpu_enable_fast_math=false"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.stdout.strip().splitlines()[2] == "--xla_cpu_enable_fast_math=false", out
