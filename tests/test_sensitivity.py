@@ -27,8 +27,13 @@ import jax.numpy as jnp
 import pytest
 
 from jaxsafe import sensitivity as se
+from jaxsafe.scenes import point_robot as pr
 
 STEPS = {"gamma": 1e-4, "d_safe": 1e-5, "radius": 1e-5}
+# The solves stop at the first iterate that passes their KKT test (1e-7 in float64), an
+# error that divided by h = 1e-5 is 1 % of a derivative: too coarse for these checks. An
+# unreachable tolerance makes every solve run its whole budget, converged to ~1e-12.
+FD_SOLVER = {**pr.DEMO_SOLVER_OPTIONS, "tol": 1e-15, "feas_tol": 1e-15}
 REL, ABS = 0.02, 1e-7
 
 
@@ -82,7 +87,7 @@ def test_sampler_gradients_match_finite_differences_in_both_modes(x64):
     for diff in ("implicit", "unrolled"):
 
         def measures(p, k, diff=diff):
-            return se.sampler_measures(p, k, diff=diff, guide_iters=None)
+            return se.sampler_measures(p, k, diff=diff, guide_iters=None, solver_options=FD_SOLVER)
 
         both = jax.jit(lambda p, k, f=measures: (f(p, k), jax.jacrev(f)(p, k)))  # one compile
         for gamma, d_safe, radius, seed in _SAMPLER_CONFIGS:
@@ -111,8 +116,12 @@ _EPISODE_CONFIGS = [(0.6, 0.015, 4), (0.8, 0.02, 2)]
 def test_episode_gradients_match_finite_differences(x64):
     both = jax.jit(
         lambda p, k: (
-            se.episode_measures(p, k, num_replans=3, guide_iters=None),
-            jax.jacrev(lambda q: se.episode_measures(q, k, num_replans=3, guide_iters=None))(p),
+            se.episode_measures(p, k, num_replans=3, guide_iters=None, solver_options=FD_SOLVER),
+            jax.jacrev(
+                lambda q: se.episode_measures(
+                    q, k, num_replans=3, guide_iters=None, solver_options=FD_SOLVER
+                )
+            )(p),
         )
     )
     for gamma, d_safe, seed in _EPISODE_CONFIGS:
