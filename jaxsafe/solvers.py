@@ -391,15 +391,7 @@ def _sqp(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg):
         finite = jnp.all(jnp.isfinite(new)) & jnp.all(jnp.isfinite(lam))
         new = jnp.where(finite, new, state.delta)
         lam = jnp.where(finite, lam, state.lam)
-        # The iterate that passed the test is the answer: kept, with its multipliers.
-        return _SqpState(
-            jnp.where(ok, state.delta, new),
-            jnp.where(ok, state.lam, lam),
-            jnp.where(ok, state.mu, mu),
-            jnp.where(ok, state.k, state.iterations),
-            ok,
-            state.k + 1,
-        )
+        return state._replace(delta=new, lam=lam, mu=mu), ok
 
     rows = lam0.shape[0] + (2 * n if opts.has_bound else 0)
     lam_full = jnp.zeros((rows,), delta0.dtype).at[: lam0.shape[0]].set(lam0)
@@ -416,7 +408,11 @@ def _sqp(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg):
 
 
 def _iterate(step, state, opts):
-    """Applies `step` until `state.done` (the KKT test passed) or `opts.max_iters` steps.
+    """Applies `step` until the KKT test passes or `opts.max_iters` steps.
+
+    `step(state) -> (proposal, ok)`: ok is the test at `state`, proposal the next iterate.
+    Where ok, `state` is the answer and is kept as it is (with its multipliers), `done` is
+    set and `iterations` records the step; `k` counts steps taken.
 
     Forward and implicit differentiation: a `while_loop`, so a chunk stops at the first
     iterate that passes (one step for an already safe chunk); under vmap the loop runs
@@ -425,14 +421,20 @@ def _iterate(step, state, opts):
     whose finished steps are a `cond` (skipped unbatched; under vmap a select that freezes
     the finished lanes), which gives the same iterates.
     """
+
+    def advance(s):
+        proposal, ok = step(s)
+        kept = jax.tree_util.tree_map(lambda new, old: jnp.where(ok, old, new), proposal, s)
+        return kept._replace(iterations=jnp.where(ok, s.k, s.iterations), done=ok, k=s.k + 1)
+
     if opts.diff == "unrolled":
 
         def frozen(s, _):
-            return jax.lax.cond(s.done, lambda t: t, step, s), None
+            return jax.lax.cond(s.done, lambda t: t, advance, s), None
 
         state, _ = jax.lax.scan(frozen, state, None, length=opts.max_iters)
         return state
-    return jax.lax.while_loop(lambda s: (s.k < opts.max_iters) & ~s.done, step, state)
+    return jax.lax.while_loop(lambda s: (s.k < opts.max_iters) & ~s.done, advance, state)
 
 
 def _damped(w, iters=24, floor=0.2):
@@ -540,16 +542,7 @@ def _auglag(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg):
         raise_rho = viol_new > 0.25 * state.prev_viol
         rho = jnp.where(raise_rho, jnp.minimum(10.0 * state.rho, rho_max), state.rho)
         lam = jnp.where(jnp.all(jnp.isfinite(lam)), lam, state.lam)
-        keep = lambda old, new: jnp.where(ok, old, new)  # noqa: E731  the passing iterate
-        return _AlState(
-            keep(state.delta, x),
-            keep(state.lam, lam),
-            keep(state.rho, rho),
-            keep(state.prev_viol, viol_new),
-            keep(state.k, state.iterations),  # the step at which the test passed
-            ok,
-            state.k + 1,
-        )
+        return state._replace(delta=x, lam=lam, rho=rho, prev_viol=viol_new), ok
 
     g0, jac0 = full_lin(delta0)
     row = jnp.max(jnp.sum(jac0 * jac0, axis=1), initial=0.0)
