@@ -276,3 +276,22 @@ def test_train_cli_runs_xla_serially_unless_told():
     env["XLA_FLAGS"] = "--xla_cpu_enable_fast_math=false"
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert out.stdout.strip().splitlines()[2] == "--xla_cpu_enable_fast_math=false", out
+
+
+def test_clean_windows_drop_rows_whose_label_window_was_perturbed():
+    # Row t is clean iff none of the executed steps t..t+H-1 was perturbed; steps past the
+    # episode's end are the padding and count as unperturbed.
+    n = H + 4
+    acts = np.zeros((n, D), np.float32)
+    obs = np.zeros((n, trained.OBS_DIM), np.float32)
+    perturbed = np.zeros(n, bool)
+    perturbed[H + 1] = True  # rows 2..H+1 see it inside their window
+    data = trained.episodes_to_dataset([(obs, acts, 0, 0, perturbed)])
+    want = np.ones(n, bool)
+    want[2 : H + 2] = False
+    np.testing.assert_array_equal(data.clean, want)
+    kept = data.select(data.clean)
+    assert kept.obs.shape[0] == want.sum() and kept.clean.all()
+    assert trained.episodes_to_dataset([(obs, acts, 0, 0)]).clean is None
+    with pytest.raises(ValueError, match="perturbation flags"):
+        trained.episodes_to_dataset([(obs, acts, 0, 0, perturbed), (obs, acts, 0, 1)])

@@ -171,6 +171,14 @@ class TrainConfig:
       width, depth: the residual MLP (depth blocks of width units).
       steps, batch_size, learning_rate, warmup: optax AdamW with warmup + cosine decay.
       weight_decay: AdamW's.
+      time_features: sin/cos pairs of the flow-time embedding.
+      drift_rate, drift_scale: per-step rate of a 3-8 step drift burst, during which a
+        constant random translation offset of up to drift_scale units per axis is added
+        to the executed action (larger excursions than the per-step noise, to recover from).
+      clean_windows: keep only the training rows whose H-step label window was executed
+        unperturbed (no noise, drift or glitch inside it). With perturbed steps inside the
+        window the later labels react to perturbations the policy cannot foresee, so a
+        sampled chunk would replay corrections for drifts that do not happen.
     """
 
     episodes_per_task: int = 32
@@ -184,6 +192,9 @@ class TrainConfig:
     warmup: int = 500
     weight_decay: float = 1e-4
     time_features: int = 16
+    drift_rate: float = 0.0
+    drift_scale: float = 0.0
+    clean_windows: bool = False
 
 
 def _dense(key, n_in, n_out, scale=1.0):
@@ -312,12 +323,18 @@ def flow_matching_loss(
 class Dataset(NamedTuple):
     """Demonstrations: obs (M, O) raw observations; chunks (M, H, d) the expert's next H
     actions (scene units; padded with the finished action past the episode's end);
-    task (M,) int; episode (M,) int (global episode number)."""
+    task (M,) int; episode (M,) int (global episode number); clean (M,) bool, True where
+    no executed step of the row's label window was perturbed (None: not recorded)."""
 
     obs: np.ndarray
     chunks: np.ndarray
     task: np.ndarray
     episode: np.ndarray
+    clean: np.ndarray | None = None
+
+    def select(self, rows: np.ndarray) -> Dataset:
+        """The dataset restricted to `rows` (a boolean mask or indices)."""
+        return Dataset(*(None if f is None else f[rows] for f in self))
 
 
 def _stack(trees):
@@ -338,6 +355,8 @@ def collect(
     progress: bool = True,
     *,
     grip_glitch: float = 0.0,
+    drift_rate: float = 0.0,
+    drift_scale: float = 0.0,
     slots_per_task: int = _SLOTS_PER_TASK,
     block: int = _BLOCK_STEPS,
 ) -> tuple[Dataset, dict]:
@@ -372,19 +391,28 @@ def collect(
         state = env.reset_from_key(key, True)
         dtype = state.data.qpos.dtype
         sigma = jax.random.uniform(jax.random.fold_in(key, 1), (), dtype, 0.0, action_noise)
-        return state, experts.init(env, state, False), key, sigma, jnp.int32(0)
+        zero = jnp.int32(0)
+        return state, experts.init(env, state, False), key, sigma, zero, zero, jnp.zeros(3, dtype)
+
+    def burst(k_start, k_len, counter, rate):
+        """Counts down a running burst, or starts one of 3-8 steps at `rate` per step."""
+        start = (counter <= 0) & (jax.random.uniform(k_start) < rate)
+        return jnp.where(start, jax.random.randint(k_len, (), 3, 9), counter - 1), start
 
     def segment(env, task, carry, episode):
         def body(c, _):
-            s, x, key, sigma, glitch = c
+            s, x, key, sigma, glitch, drifting, offset = c
             a, x_new = experts.act(env, s, x)
-            k_n, k_g, k_l = jax.random.split(jax.random.fold_in(key, s.steps + 2), 3)
-            noise = sigma * jax.random.normal(k_n, (3,), a.dtype)
-            glitch = jnp.where(
-                (glitch <= 0) & (jax.random.uniform(k_g) < grip_glitch),
-                jax.random.randint(k_l, (), 3, 9),
-                glitch - 1,
+            k_n, k_g, k_l, k_d, k_dl, k_do = jax.random.split(
+                jax.random.fold_in(key, s.steps + 2), 6
             )
+            noise = sigma * jax.random.normal(k_n, (3,), a.dtype)
+            glitch, _ = burst(k_g, k_l, glitch, grip_glitch)
+            drifting, started = burst(k_d, k_dl, drifting, drift_rate)
+            offset = jnp.where(
+                started, jax.random.uniform(k_do, (3,), a.dtype, -drift_scale, drift_scale), offset
+            )
+            noise = noise + jnp.where(drifting > 0, offset, 0.0)
             # Only a close while the expert wants open, clear of every object: a grasp or
             # a drop by the glitch would move the objects off the expert's fixed plan.
             grasp = tt.grasp_points(env.params, env.index, s)
@@ -392,9 +420,16 @@ def collect(
             flip = (glitch > 0) & (a[6] < 0) & (s.attached < 0) & far
             executed = a.at[:3].add(noise).at[6].set(jnp.where(flip, 1.0, a[6]))
             live = ~s.done
-            row = {"obs": observation(env, s, task), "action": a, "live": live}
+            perturbed = flip | jnp.any(noise != 0)
+            row = {
+                "obs": observation(env, s, task),
+                "action": a,
+                "perturbed": perturbed,
+                "live": live,
+            }
             x_new = jax.tree.map(lambda n, o: jnp.where(live, n, o), x_new, x)
-            return (env.step(s, executed), x_new, key, sigma, glitch), row
+            carry = (env.step(s, executed), x_new, key, sigma, glitch, drifting, offset)
+            return carry, row
 
         return jax.lax.scan(body, carry, None, length=block)
 
@@ -411,17 +446,25 @@ def collect(
     )
     success = outcomes["success"]
     episodes = [
-        (rows[(i, e)]["obs"], rows[(i, e)]["action"], int(task_ids[i]), i * episodes_per_task + e)
+        (
+            rows[(i, e)]["obs"],
+            rows[(i, e)]["action"],
+            int(task_ids[i]),
+            i * episodes_per_task + e,
+            rows[(i, e)]["perturbed"],
+        )
         for i in range(len(tasks))
         for e in range(episodes_per_task)
         if success[i, e]
     ]
     data = episodes_to_dataset(episodes)
+    perturbed = np.concatenate([ep[4] for ep in episodes]) if episodes else np.zeros(0, bool)
     summary = {
         "episodes": int(success.size),
         "successful_episodes": int(success.sum()),
         "expert_success_per_task": {t: float(success[i].mean()) for i, t in enumerate(tasks)},
         "samples": int(data.obs.shape[0]),
+        "perturbed_step_share": float(perturbed.mean()) if perturbed.size else 0.0,
         "control_steps_simulated": int(outcomes["steps"].sum()),
         "seconds": time.perf_counter() - start,
     }
@@ -433,11 +476,21 @@ def episodes_to_dataset(episodes) -> Dataset:
     actions, padded past the episode's end with the finished expert's action.
 
     Args:
-      episodes: iterable of (obs (n, O), actions (n, d), task id, episode id).
+      episodes: iterable of (obs (n, O), actions (n, d), task id, episode id) or of
+        (obs, actions, task id, episode id, perturbed (n,) bool): with the flags, row t is
+        `clean` when none of the executed steps t..t+H-1 was perturbed (steps past the
+        end count as unperturbed).
     """
     done_pad = np.broadcast_to(np.asarray(_DONE_ACTION, np.float32), (HORIZON - 1, ACTION_DIM))
-    rows_obs, rows_chunk, rows_task, rows_ep = [], [], [], []
-    for obs, acts, task, ep in episodes:
+    rows_obs, rows_chunk, rows_task, rows_ep, rows_clean = [], [], [], [], []
+    flagged = None
+    for episode in episodes:
+        obs, acts, task, ep = episode[:4]
+        has_flags = len(episode) > 4
+        if flagged is None:
+            flagged = has_flags
+        elif flagged != has_flags:
+            raise ValueError("either every episode has perturbation flags or none has")
         n = obs.shape[0]
         padded = np.concatenate([np.asarray(acts, np.float32), done_pad])
         windows = np.lib.stride_tricks.sliding_window_view(padded, (HORIZON, ACTION_DIM))
@@ -445,6 +498,9 @@ def episodes_to_dataset(episodes) -> Dataset:
         rows_obs.append(obs)
         rows_task.append(np.full(n, task, np.int32))
         rows_ep.append(np.full(n, ep, np.int32))
+        if has_flags:
+            bad = np.concatenate([np.asarray(episode[4], bool), np.zeros(HORIZON - 1, bool)])
+            rows_clean.append(~np.lib.stride_tricks.sliding_window_view(bad, HORIZON).any(1)[:n])
     if not rows_obs:
         raise ValueError("no successful episode to train on")
     return Dataset(
@@ -452,6 +508,7 @@ def episodes_to_dataset(episodes) -> Dataset:
         chunks=np.concatenate(rows_chunk).astype(np.float32),
         task=np.concatenate(rows_task),
         episode=np.concatenate(rows_ep),
+        clean=np.concatenate(rows_clean) if flagged else None,
     )
 
 
@@ -549,8 +606,12 @@ def train(
     config: TrainConfig | None = None,
     out: str | Path | None = None,
     progress: bool = True,
+    slots_per_task: int = _SLOTS_PER_TASK,
 ) -> tuple[TrainedPolicy, dict]:
     """Collects demonstrations, trains, and (with `out`) saves: what `jaxsafe train` runs.
+
+    `slots_per_task` is how many worlds per task the collection simulates at once (more
+    on a GPU); which episodes are collected does not depend on it.
 
     Returns the policy and its metadata (the config, data summary, loss log and timings,
     also written next to the weights).
@@ -565,7 +626,15 @@ def train(
         config.action_noise,
         progress=progress,
         grip_glitch=config.grip_glitch,
+        drift_rate=config.drift_rate,
+        drift_scale=config.drift_scale,
+        slots_per_task=slots_per_task,
     )
+    if config.clean_windows:
+        data = data.select(data.clean)
+        summary["samples_trained"] = int(data.obs.shape[0])
+        if data.obs.shape[0] == 0:
+            raise ValueError("clean_windows left no row: every label window was perturbed")
     policy, log = fit(data, config, seed, progress=progress)
     meta = {
         "format": _FORMAT,
