@@ -38,6 +38,10 @@ RECIPES: dict[str, tuple[str, dict]] = {
         "drift bursts (rate 0.03, up to 0.5 units) + glitches, no per-step noise, 128 eps",
         {"episodes_per_task": 128, "action_noise": 0.0, "drift_rate": 0.03, "drift_scale": 0.5},
     ),
+    "drift_clean": (
+        "drift bursts (rate 0.03, up to 0.5 units) + glitches, clean label windows, 32 eps",
+        {"action_noise": 0.0, "drift_rate": 0.03, "drift_scale": 0.5, "clean_windows": True},
+    ),
     "drift_clean_128": (
         "drift_128 with clean label windows only",
         {
