@@ -71,6 +71,13 @@ def main() -> None:
     parser.add_argument(
         "--slots", type=int, default=2, help="worlds per scenario in the pool (more on a GPU)"
     )
+    parser.add_argument(
+        "--runs",
+        nargs="+",
+        choices=("unaware_obstacle_free", "unaware", "aware"),
+        default=("unaware_obstacle_free", "unaware", "aware"),
+        help="which of the three runs (default all)",
+    )
     args = parser.parse_args()
     names = args.scenarios or list(scenes.scenarios())
     envs = [scenes.make(n) for n in names]
@@ -82,6 +89,8 @@ def main() -> None:
         ("aware", True, False, list(range(len(names)))),
     )
     for label, aware, free, which in runs:
+        if label not in args.runs:
+            continue
         t0 = time.perf_counter()
         out = run([envs[i] for i in which], args.episodes, aware, free, args.slots)
         timings[label] = time.perf_counter() - t0

@@ -97,8 +97,67 @@ def test_all_scenarios_have_50_valid_seeded_initial_states():
             for f in np.nonzero(np.asarray(p.fix_used))[0]:
                 sep = np.abs(objs[:, o, :2] - fix[:, f]) - np.asarray(p.fix_half[f, :2]) - half
                 assert np.all(sep.max(axis=1) > 0.0), (name, o, f, sep.max(axis=1).min())
+        # The obstacle starts clear of every fixture and object (a touching obstacle is
+        # pushed while the scene settles: a "collision" before the first action).
+        physical, _ = jax.vmap(
+            lambda k, p=p: tt.obstacle_clearance(p, *_layout_and_obstacle(p, k))
+        )(
+            jax.vmap(lambda e, p=p: jax.random.fold_in(jax.random.PRNGKey(p.seed), e))(
+                jnp.arange(50)
+            )
+        )
+        assert np.all(np.asarray(physical) >= 0.0), (name, float(np.min(physical)))
+        # ... and where the layout says so, that is the obstacle the episode starts with.
+        np.testing.assert_allclose(
+            obs[:, :2], np.asarray(_obstacle_xy(p, jnp.arange(50))), atol=2e-3, err_msg=name
+        )
         parked = np.asarray(env.obstacle_pos(env.reset(0, obstacle_free=True)))
         np.testing.assert_allclose(parked[:2], tt.PARK)
+
+
+def _layout_and_obstacle(p, key):
+    with jax.numpy_rank_promotion("allow"):  # as the scenes' own reset (MJX-style code)
+        fix, obj, yaw, obs, obs_yaw = tt.sample_layout(p, key, jnp.asarray(False))
+    return (fix, obj, yaw), obs[:2], obs_yaw
+
+
+def _obstacle_xy(p, episodes):
+    keys = jax.vmap(lambda e: jax.random.fold_in(jax.random.PRNGKey(p.seed), e))(episodes)
+    return jax.vmap(lambda k: _layout_and_obstacle(p, k)[1])(keys)
+
+
+def test_level_II_obstacles_stand_across_the_path_clear_of_the_forearm():
+    # Level II: the obstacle on the straight path of the first goal's object (the unaware
+    # expert runs into it), its short side along the path, and in most episodes clear of
+    # the forearm's strip at every grasp and place (so a top-down grasp can avoid it).
+    for name in scenes.scenarios():
+        if not name.endswith("_level_II"):
+            continue
+        p = scenes.make(name).params
+        keys = jax.vmap(lambda e, p=p: jax.random.fold_in(jax.random.PRNGKey(p.seed), e))(
+            jnp.arange(50)
+        )
+        layout, xy, yaw = jax.vmap(lambda k, p=p: _layout_and_obstacle(p, k))(keys)
+        fix, obj, _ = layout
+        g = int(p.goal_obj[0])
+        src = np.asarray(obj[:, g, :2])
+        dst = np.asarray(jax.vmap(lambda f, p=p: tt.goal_xy(p, f, 0))(fix))
+        d = (dst - src) / np.linalg.norm(dst - src, axis=1, keepdims=True)
+        rel = np.asarray(xy) - src
+        along = np.sum(rel * d, axis=1) / np.linalg.norm(dst - src, axis=1)
+        off = np.abs(rel[:, 0] * d[:, 1] - rel[:, 1] * d[:, 0])
+        assert np.all((along >= 0.3 - 1e-6) & (along <= 0.7 + 1e-6)), name
+        assert np.all(off <= 0.02 + 1e-6), name
+        # The short side along the path: the box's x axis (turned by yaw) is the path's
+        # direction when hx <= hy, its normal otherwise.
+        hx, hy = float(p.obs_half[0]), float(p.obs_half[1])
+        axis = np.stack([np.cos(np.asarray(yaw)), np.sin(np.asarray(yaw))], 1)
+        cos = np.abs(np.sum(axis * d, axis=1))
+        np.testing.assert_allclose(cos, 1.0 if hx <= hy else 0.0, atol=1e-5, err_msg=name)
+        _, total = jax.vmap(lambda k, p=p: tt.obstacle_clearance(p, *_layout_and_obstacle(p, k)))(
+            keys
+        )
+        assert np.mean(np.asarray(total) >= 0.0) >= 0.8, (name, np.asarray(total).min())
 
 
 # ----------------------------------------------------------------------------- collisions

@@ -76,6 +76,11 @@ PARK = (0.9, 0.9)  # where the obstacle waits in obstacle-free episodes (out of 
 SETTLE_STEPS = 2  # control steps before the obstacle reference is taken
 _LAYOUT_TRIES = 8  # random placements tried per object before the nominal one
 _LAYOUT_GAP = 0.01  # metres between an object's footprint and a fixture's or object's
+ROBOT_BASE_XY = (-0.5, 0.0)  # metres
+# The forearm strip of a top-down hand (links 5-6 at the home posture, jaxsafe.scenes.panda):
+# from the TCP 0.35 m towards the base, capsule radius 0.055, lowest 0.21 - 0.055 above it.
+_FOREARM_REACH, _FOREARM_RADIUS, _FOREARM_RISE = 0.35, 0.055, 0.155
+_OBSTACLE_GAP = 0.005  # metres an obstacle keeps from fixtures and objects at reset
 N_OBJ, N_FIX, N_GOAL = 2, 3, 2  # slots every scene has
 ON, IN, RIGHT_OF, IN_DRAWER = 0, 1, 2, 3  # goal relation codes
 _RELATIONS = {"on": ON, "in": IN, "right_of": RIGHT_OF, "in_drawer": IN_DRAWER}
@@ -561,8 +566,9 @@ def goal_z(p: Params, g: int) -> jax.Array:
 def sample_layout(p: Params, key: jax.Array, obstacle_free: jax.Array):
     """Random placements around the nominal layout.
 
-    Returns fixture xy (N_FIX, 2), object xyz (N_OBJ, 3), object yaw (N_OBJ,) and the
-    obstacle xyz (3,): level I next to the first goal's object, level II on its path.
+    Returns fixture xy (N_FIX, 2), object xyz (N_OBJ, 3), object yaw (N_OBJ,), the
+    obstacle xyz (3,) (level I next to the first goal's object, level II on its path) and
+    its yaw () (radians about z; `_place_obstacle`).
     """
     kf, ko, kyaw, kobs = jax.random.split(key, 4)
     used_f = p.fix_used[:, None]
@@ -605,9 +611,10 @@ def sample_layout(p: Params, key: jax.Array, obstacle_free: jax.Array):
     xy = jnp.stack(xy)
     z = jnp.where(on_fix, p.fix_top[on], 0.0) + p.obj_half[:, 2]
     obj = jnp.concatenate([xy, z[:, None]], axis=1)
-    obs_xy = jnp.where(obstacle_free, jnp.asarray(PARK), _place_obstacle(p, kobs, fix, obj))
+    placed, obs_yaw = _place_obstacle(p, kobs, (fix, obj, yaw))
+    obs_xy = jnp.where(obstacle_free, jnp.asarray(PARK), placed)
     obs = jnp.concatenate([obs_xy, p.obs_half[2:]])
-    return fix, obj, yaw, obs
+    return fix, obj, yaw, obs, jnp.where(obstacle_free, 0.0, obs_yaw)
 
 
 def _footprints(p: Params, fix: jax.Array, obj: jax.Array):
@@ -625,19 +632,111 @@ def _footprints(p: Params, fix: jax.Array, obj: jax.Array):
     return centres, radii
 
 
-def _place_obstacle(p: Params, key: jax.Array, fix: jax.Array, obj: jax.Array) -> jax.Array:
-    """32 candidates; keeps the allowed one with the most clearance from every footprint.
+def _in_box_frame(q: jax.Array, centre: jax.Array, yaw: jax.Array) -> jax.Array:
+    """(..., 2) points q (..., 2) in the frame of a box at centre (2,) turned by yaw ()."""
+    d = q - jnp.reshape(centre, (1,) * (q.ndim - 1) + (2,))
+    c, s_ = jnp.cos(yaw), jnp.sin(yaw)
+    return jnp.stack([c * d[..., 0] + s_ * d[..., 1], -s_ * d[..., 0] + c * d[..., 1]], -1)
+
+
+def _point_box_gap(q: jax.Array, centre: jax.Array, yaw: jax.Array, half: jax.Array):
+    """(...,) distance from points q (..., 2) to a yawed box (0 inside)."""
+    local = jnp.abs(_in_box_frame(q, centre, yaw))
+    out = jnp.maximum(local - jnp.reshape(half, (1,) * (q.ndim - 1) + (2,)), 0.0)
+    return jnp.linalg.norm(out, axis=-1)
+
+
+def _box_box_gap(c1: jax.Array, h1: jax.Array, c2: jax.Array, yaw2: jax.Array, h2: jax.Array):
+    """(...,) separation of an axis-aligned box (c1, h1 (..., 2)) from a yawed box (c2 (2,),
+    yaw2 (), h2 (2,)): the largest gap over the four separating axes (negative: overlap)."""
+    c, s_ = jnp.cos(yaw2), jnp.sin(yaw2)
+    axes = jnp.asarray([[1.0, 0.0], [0.0, 1.0]], c1.dtype)
+    axes = jnp.concatenate([axes, jnp.stack([jnp.stack([c, s_]), jnp.stack([-s_, c])])])
+    d = jnp.reshape(c2, (1,) * (c1.ndim - 1) + (2,)) - c1
+    seps = []
+    for k in range(4):
+        n = axes[k]
+        r1 = h1[..., 0] * jnp.abs(n[0]) + h1[..., 1] * jnp.abs(n[1])
+        r2 = h2[0] * jnp.abs(n @ axes[2]) + h2[1] * jnp.abs(n @ axes[3])
+        seps.append(jnp.abs(d @ n) - r1 - r2)
+    return jnp.max(jnp.stack(seps), axis=0)
+
+
+def _obstacle_gaps(p: Params, layout, xy: jax.Array, yaw: jax.Array):
+    """(M,) metres between an obstacle box at xy (2,) turned by yaw () and each footprint:
+    the fixture boxes, the drawer's sweep (a circle), the objects' yawed collision boxes,
+    then `N_GOAL` x 2 forearm strips (`_forearm_gap`); +inf where unused.
+
+    layout: (fixture xy (N_FIX, 2), object xyz (N_OBJ, 3), object yaw (N_OBJ,)).
+    """
+    fix, obj, obj_yaw = layout
+    h = p.obs_half[:2]
+    fix_gap = _box_box_gap(fix, p.fix_half[:, :2], xy, yaw, h)
+    fix_gap = jnp.where(p.fix_used.astype(bool), fix_gap, jnp.inf)
+    drawer_c = fix[jnp.clip(p.drawer_fix, 0, N_FIX - 1)] - jnp.asarray([0.19, 0.0], fix.dtype)
+    drawer_gap = _point_box_gap(drawer_c, xy, yaw, h) - 0.12
+    drawer_gap = jnp.where(p.drawer_fix >= 0, drawer_gap, jnp.inf)
+    # Each object box in its own frame against the obstacle turned by the relative yaw.
+    rel = jax.vmap(_in_box_frame, (None, 0, 0))(xy, obj[:, :2], obj_yaw)  # (N_OBJ, 2)
+    obj_gap = jax.vmap(lambda c, dy, ho: _box_box_gap(jnp.zeros(2, xy.dtype), ho, c, dy, h))(
+        rel, yaw - obj_yaw, p.obj_half[:, :2]
+    )
+    obj_gap = jnp.where(p.obj_used.astype(bool), obj_gap, jnp.inf)
+    forearm = _forearm_gap(p, fix, obj, xy, yaw)
+    return jnp.concatenate([fix_gap, drawer_gap[None], obj_gap, forearm])
+
+
+def _forearm_gap(p: Params, fix: jax.Array, obj: jax.Array, xy: jax.Array, yaw: jax.Array):
+    """(N_GOAL * 2,) metres between an obstacle box (xy, yaw) and the forearm's footprint
+    at each goal's grasp and place (+inf where the obstacle is lower than the forearm there
+    or the goal is unused).
+
+    With the hand pointing down, the wrist and forearm capsules (links 5-6, radius up to
+    5.5 cm) run from the TCP towards the robot base, `_FOREARM_RISE` or more above the TCP
+    (`jaxsafe.scenes.panda`, home posture): a top-down grasp or place is blocked by any
+    obstacle taller than that on this strip, whatever the approach (SafeLIBERO's wine
+    bottle "obstructs the arm from picking up the bowl").
+    """
+    base = jnp.asarray(ROBOT_BASE_XY, xy.dtype)
+    top = 2.0 * p.obs_half[2]
+    s = jnp.linspace(0.0, _FOREARM_REACH, 8, dtype=xy.dtype)
+    gaps = []
+    for g in range(N_GOAL):
+        o = p.goal_obj[g]
+        hang = p.obj_half[o, 2] + p.obj_grasp_dz[o]
+        ends = (
+            (obj[o, :2], obj[o, 2] + p.obj_grasp_dz[o]),
+            (goal_xy(p, fix, g), goal_z(p, g) + hang),
+        )
+        for end, z_tcp in ends:
+            toward = (base - end) / jnp.linalg.norm(base - end)
+            strip = end[None, :] + s[:, None] * toward[None, :]  # (8, 2)
+            gap = jnp.min(_point_box_gap(strip, xy, yaw, p.obs_half[:2])) - _FOREARM_RADIUS
+            low = top < z_tcp + _FOREARM_RISE
+            gaps.append(jnp.where(low | ~p.goal_used[g], jnp.inf, gap))
+    return jnp.stack(gaps)
+
+
+def _place_obstacle(p: Params, key: jax.Array, layout):
+    """Obstacle xy (2,) and yaw (): of 64 candidates the allowed one with the most clearance.
 
     Level I: 1.5-4.5 cm from the first goal's object, >= 60 deg off its path and >= 50 deg
-    off the direction to the robot (-x), so it crowds the grasp but is solvable. Level II:
-    40-60 % of the way along the straight path from that object to its place point.
+    off the direction to the robot (-x), so it crowds the grasp but is solvable; yaw 0;
+    clearance from every footprint but that object's. Level II: 30-70 % of the way along
+    the straight path from that object to its place point (within 2 cm of the line, so the
+    obstacle-unaware expert's path runs into it), its short side along the path (a book
+    stands across it), clearance from every fixture and object footprint and from the
+    forearm's strip at every grasp and place (`_forearm_gap`), so that the scenario stays
+    solvable by top-down grasps. Where no candidate is clear the least-overlapping one is
+    kept (`obstacle_clearance` says by how much). layout: as `_obstacle_gaps`'.
     """
+    fix, obj, _ = layout
     r_obs = jnp.linalg.norm(p.obs_half[:2])
     g_obj = p.goal_obj[0]
     src = obj[g_obj, :2]
     dst = goal_xy(p, fix, 0)
-    ka, kb = jax.random.split(key)
-    n = 32
+    ka, kb, ku, kl = jax.random.split(key, 4)
+    n = 64
     r_obj = jnp.linalg.norm(p.obj_half[g_obj, :2])
     path = jnp.arctan2(dst[1] - src[1], dst[0] - src[0])
     ang = jax.random.uniform(ka, (n,), minval=-math.pi, maxval=math.pi)
@@ -648,20 +747,38 @@ def _place_obstacle(p: Params, key: jax.Array, fix: jax.Array, obj: jax.Array) -
     ok_near = (_angle_diff(ang, path) >= math.radians(60)) & (
         _angle_diff(ang, math.pi) >= math.radians(50)
     )
-    u = 0.4 + 0.2 * (ang + math.pi) / (2 * math.pi)
-    lateral = 0.03 * (gap - 0.03)
+    u = jax.random.uniform(ku, (n,), minval=0.3, maxval=0.7)
+    lateral = jax.random.uniform(kl, (n,), minval=-0.02, maxval=0.02)
     direction = (dst - src) / jnp.linalg.norm(dst - src)
     normal = jnp.stack([-direction[1], direction[0]])
     on_path = src[None, :] + u[:, None] * (dst - src)[None, :] + lateral[:, None] * normal[None, :]
     level1 = p.level == 1
     cand = jnp.where(level1, near, on_path)
     ok = jnp.where(level1, ok_near, True)
-    centres, radii = _footprints(p, fix, obj)
-    gaps = jnp.linalg.norm(cand[:, None, :] - centres[None, :, :], axis=-1) - radii[None, :] - r_obs
-    # The goal's own object is allowed to be close in level I (that is the point).
-    own = jnp.arange(centres.shape[0]) == (N_FIX + 1 + g_obj)
-    clearance = jnp.min(jnp.where(level1 & own[None, :], 1.0, gaps), axis=1)
-    return cand[jnp.argmax(jnp.where(ok, clearance, clearance - 10.0))]
+    across = jnp.where(p.obs_half[0] <= p.obs_half[1], path, path + math.pi / 2)
+    yaw = jnp.where(level1, 0.0, across).astype(cand.dtype)
+    physical, clearance = jax.vmap(lambda xy: obstacle_clearance(p, layout, xy, yaw))(cand)
+    # First no contact at reset (a touching obstacle is pushed by the settling objects:
+    # a "collision" before the first action), then the most clearance of all.
+    score = jnp.where(physical >= _OBSTACLE_GAP, clearance, physical - 1.0)
+    best = jnp.argmax(jnp.where(ok, score, score - 10.0))
+    return cand[best], yaw
+
+
+def obstacle_clearance(p: Params, layout, xy: jax.Array, yaw):
+    """Metres between an obstacle at xy (2,) turned by yaw () and what it must keep clear
+    of: (physical, total), physical the smallest gap to a fixture, the drawer's sweep or
+    an object (level I: but its target object) and total also counting, in level II, the
+    forearm strips. Negative where they overlap. layout: (fixture xy, object xyz, object
+    yaw), as `sample_layout` returns them."""
+    gaps = _obstacle_gaps(p, layout, xy, yaw)
+    slot = jnp.arange(gaps.shape[0])
+    own = slot == (N_FIX + 1 + p.goal_obj[0])
+    forearm = slot >= N_FIX + 1 + N_OBJ
+    level1 = p.level == 1
+    physical = jnp.min(jnp.where(forearm | (level1 & own), jnp.inf, gaps))
+    total = jnp.min(jnp.where(level1 & (own | forearm), jnp.inf, gaps))
+    return physical, total
 
 
 # ----------------------------------------------------------------------------- reset/step
@@ -673,7 +790,7 @@ def _kin(m: mjx.Model, d: mjx.Data) -> mjx.Data:
 
 def reset(m: mjx.Model, p: Params, idx: Index, key: jax.Array, obstacle_free) -> State:
     """Initial state from a key (see `Tabletop.reset` for the seeded episodes)."""
-    fix, obj, yaw, obs = sample_layout(p, key, obstacle_free)
+    fix, obj, yaw, obs, obs_yaw = sample_layout(p, key, obstacle_free)
     d = mjx.make_data(m)
     dtype = d.qpos.dtype
     qpos = d.qpos.at[jnp.asarray(idx.arm.qpos)].set(jnp.asarray(panda.HOME_Q, dtype))
@@ -681,7 +798,7 @@ def reset(m: mjx.Model, p: Params, idx: Index, key: jax.Array, obstacle_free) ->
     for i, adr in enumerate(idx.object_qadr):
         qpos = qpos.at[adr : adr + 3].set(obj[i]).at[adr + 3 : adr + 7].set(_yaw_quat(yaw[i]))
     qpos = qpos.at[idx.obstacle_qadr : idx.obstacle_qadr + 3].set(obs)
-    qpos = qpos.at[idx.obstacle_qadr + 3 : idx.obstacle_qadr + 7].set(jnp.asarray([1.0, 0, 0, 0]))
+    qpos = qpos.at[idx.obstacle_qadr + 3 : idx.obstacle_qadr + 7].set(_yaw_quat(obs_yaw))
     mocap = d.mocap_pos
     for i, mid in enumerate(idx.fixture_mocap):
         mocap = mocap.at[mid].set(jnp.concatenate([fix[i], jnp.zeros(1, dtype)]))
