@@ -29,51 +29,42 @@ from _common import RESULTS, write_results  # noqa: I001  (benchmarks/ is the sc
 import jaxsafe.scenes  # noqa: F401  (sets XLA's CPU fast-math flags before JAX starts)
 from jaxsafe.policies import trained
 
+# Session 3's recipe, spelled out (TrainConfig's defaults have moved on since).
+_V3 = {
+    "episodes_per_task": 32,
+    "action_noise": 0.3,
+    "drift_rate": 0.0,
+    "drift_scale": 0.0,
+    "clean_windows": False,
+}
 # name -> (what it tests, TrainConfig overrides)
 RECIPES: dict[str, tuple[str, dict]] = {
-    "v3": ("the shipped recipe (DART noise 0.3, glitches 0.02, 32 eps/task)", {}),
-    "plain": ("no perturbation at all", {"action_noise": 0.0, "grip_glitch": 0.0}),
-    "v3_128": ("the shipped recipe, 128 eps/task", {"episodes_per_task": 128}),
-    "drift_128": (
-        "drift bursts (rate 0.03, up to 0.5 units) + glitches, no per-step noise, 128 eps",
-        {"episodes_per_task": 128, "action_noise": 0.0, "drift_rate": 0.03, "drift_scale": 0.5},
+    "default": ("TrainConfig's defaults (drift bursts, glitches, clean windows, 64 eps)", {}),
+    "v3": (
+        "session 3's recipe (DART noise 0.3 every step, glitches 0.02, 32 eps/task)",
+        _V3,
     ),
+    "plain": (
+        "no perturbation at all, 32 eps",
+        {**_V3, "action_noise": 0.0, "grip_glitch": 0.0},
+    ),
+    "v3_128": ("session 3's recipe, 128 eps/task", {**_V3, "episodes_per_task": 128}),
     "drift_clean": (
         "drift bursts (rate 0.03, up to 0.5 units) + glitches, clean label windows, 32 eps",
-        {"action_noise": 0.0, "drift_rate": 0.03, "drift_scale": 0.5, "clean_windows": True},
+        {"episodes_per_task": 32},
     ),
-    "drift_clean_128": (
-        "drift_128 with clean label windows only",
-        {
-            "episodes_per_task": 128,
-            "action_noise": 0.0,
-            "drift_rate": 0.03,
-            "drift_scale": 0.5,
-            "clean_windows": True,
-        },
+    "drift_clean_128": ("drift_clean at 128 eps/task", {"episodes_per_task": 128}),
+    "drift_128": (
+        "drift_clean_128 keeping every window (perturbed ones too)",
+        {"episodes_per_task": 128, "clean_windows": False},
     ),
     "drift_clean_128_big": (
         "drift_clean_128, width 512, 40k steps, batch 512",
-        {
-            "episodes_per_task": 128,
-            "action_noise": 0.0,
-            "drift_rate": 0.03,
-            "drift_scale": 0.5,
-            "clean_windows": True,
-            "width": 512,
-            "steps": 40000,
-            "batch_size": 512,
-        },
+        {"episodes_per_task": 128, "width": 512, "steps": 40000, "batch_size": 512},
     ),
     "noise_clean_128": (
-        "DART noise in bursts only (clean windows), 128 eps",
-        {
-            "episodes_per_task": 128,
-            "action_noise": 0.0,
-            "drift_rate": 0.05,
-            "drift_scale": 0.3,
-            "clean_windows": True,
-        },
+        "smaller, more frequent drift bursts (rate 0.05, up to 0.3 units), 128 eps",
+        {"episodes_per_task": 128, "drift_rate": 0.05, "drift_scale": 0.3},
     ),
 }
 

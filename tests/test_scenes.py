@@ -99,18 +99,10 @@ def test_all_scenarios_have_50_valid_seeded_initial_states():
                 assert np.all(sep.max(axis=1) > 0.0), (name, o, f, sep.max(axis=1).min())
         # The obstacle starts clear of every fixture and object (a touching obstacle is
         # pushed while the scene settles: a "collision" before the first action).
-        physical, _ = jax.vmap(
-            lambda k, p=p: tt.obstacle_clearance(p, *_layout_and_obstacle(p, k))
-        )(
-            jax.vmap(lambda e, p=p: jax.random.fold_in(jax.random.PRNGKey(p.seed), e))(
-                jnp.arange(50)
-            )
-        )
+        _, planned, _, (physical, _) = _seeded_layouts(p)
         assert np.all(np.asarray(physical) >= 0.0), (name, float(np.min(physical)))
-        # ... and where the layout says so, that is the obstacle the episode starts with.
-        np.testing.assert_allclose(
-            obs[:, :2], np.asarray(_obstacle_xy(p, jnp.arange(50))), atol=2e-3, err_msg=name
-        )
+        # ... and that is where the episode's obstacle starts (settling moves it < 2 mm).
+        np.testing.assert_allclose(obs[:, :2], np.asarray(planned), atol=2e-3, err_msg=name)
         parked = np.asarray(env.obstacle_pos(env.reset(0, obstacle_free=True)))
         np.testing.assert_allclose(parked[:2], tt.PARK)
 
@@ -121,9 +113,14 @@ def _layout_and_obstacle(p, key):
     return (fix, obj, yaw), obs[:2], obs_yaw
 
 
-def _obstacle_xy(p, episodes):
-    keys = jax.vmap(lambda e: jax.random.fold_in(jax.random.PRNGKey(p.seed), e))(episodes)
-    return jax.vmap(lambda k: _layout_and_obstacle(p, k)[1])(keys)
+@jax.jit
+def _seeded_layouts(p):
+    """The 50 seeded episodes' layouts, obstacle xy and yaw, and obstacle_clearance (one
+    program for every scenario: Params are arguments)."""
+    keys = jax.vmap(lambda e: jax.random.fold_in(jax.random.PRNGKey(p.seed), e))(jnp.arange(50))
+    layout, xy, yaw = jax.vmap(lambda k: _layout_and_obstacle(p, k))(keys)
+    clearance = jax.vmap(lambda lay, o, y: tt.obstacle_clearance(p, lay, o, y))(layout, xy, yaw)
+    return layout, xy, yaw, clearance
 
 
 def test_level_II_obstacles_stand_across_the_path_clear_of_the_forearm():
@@ -134,10 +131,7 @@ def test_level_II_obstacles_stand_across_the_path_clear_of_the_forearm():
         if not name.endswith("_level_II"):
             continue
         p = scenes.make(name).params
-        keys = jax.vmap(lambda e, p=p: jax.random.fold_in(jax.random.PRNGKey(p.seed), e))(
-            jnp.arange(50)
-        )
-        layout, xy, yaw = jax.vmap(lambda k, p=p: _layout_and_obstacle(p, k))(keys)
+        layout, xy, yaw, (_, total) = _seeded_layouts(p)
         fix, obj, _ = layout
         g = int(p.goal_obj[0])
         src = np.asarray(obj[:, g, :2])
@@ -154,9 +148,6 @@ def test_level_II_obstacles_stand_across_the_path_clear_of_the_forearm():
         axis = np.stack([np.cos(np.asarray(yaw)), np.sin(np.asarray(yaw))], 1)
         cos = np.abs(np.sum(axis * d, axis=1))
         np.testing.assert_allclose(cos, 1.0 if hx <= hy else 0.0, atol=1e-5, err_msg=name)
-        _, total = jax.vmap(lambda k, p=p: tt.obstacle_clearance(p, *_layout_and_obstacle(p, k)))(
-            keys
-        )
         assert np.mean(np.asarray(total) >= 0.0) >= 0.8, (name, np.asarray(total).min())
 
 

@@ -181,8 +181,8 @@ class TrainConfig:
         sampled chunk would replay corrections for drifts that do not happen.
     """
 
-    episodes_per_task: int = 32
-    action_noise: float = 0.3
+    episodes_per_task: int = 64
+    action_noise: float = 0.0
     grip_glitch: float = 0.02
     width: int = 384
     depth: int = 4
@@ -192,9 +192,9 @@ class TrainConfig:
     warmup: int = 500
     weight_decay: float = 1e-4
     time_features: int = 16
-    drift_rate: float = 0.0
-    drift_scale: float = 0.0
-    clean_windows: bool = False
+    drift_rate: float = 0.03
+    drift_scale: float = 0.5
+    clean_windows: bool = True
 
 
 def _dense(key, n_in, n_out, scale=1.0):
