@@ -644,6 +644,17 @@ def _partition(predictor):
 
 
 def _solve(opts, actions, p0, obstacles, config, predictor, init, bound):
+    # Full-precision matmuls: a GPU's default for float32 (TF32, 10-bit mantissa) leaves
+    # errors near 1e-3 relative in the linearisations, far above the KKT tolerances, and the
+    # test then fails on instances it passes on the CPU (SQP converged on 76.8 % of the
+    # benchmark's instances on an H100 against 97.9 % on the CPU). No effect on CPUs.
+    with jax.default_matmul_precision("highest"):
+        return _solve_at_full_precision(
+            opts, actions, p0, obstacles, config, predictor, init, bound
+        )
+
+
+def _solve_at_full_precision(opts, actions, p0, obstacles, config, predictor, init, bound):
     dtype = actions.dtype
     h = actions.shape[0]
     k = obstacles.centers.shape[0]
