@@ -16,6 +16,7 @@ Writes benchmarks/results/expert_rates.json and .md (machine and versions includ
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -78,8 +79,19 @@ def main() -> None:
         default=("unaware_obstacle_free", "unaware", "aware"),
         help="which of the three runs (default all)",
     )
+    parser.add_argument(
+        "--merge",
+        nargs="+",
+        default=None,
+        metavar="JSON",
+        help="write one table from the results files of earlier runs (e.g. a long CPU run "
+        "done in parts, --runs at a time) instead of running anything",
+    )
     args = parser.parse_args()
     names = args.scenarios or list(scenes.scenarios())
+    if args.merge:
+        _merge(args, names)
+        return
     envs = [scenes.make(n) for n in names]
     results, timings = {}, {}
     level1 = [i for i, n in enumerate(names) if n.endswith("_level_I")]
@@ -110,11 +122,26 @@ def main() -> None:
         _write(args, names, results, timings)
 
 
+def _merge(args, names) -> None:
+    results, timings, episodes, sources = {}, {}, set(), []
+    for path in args.merge:
+        run = json.loads(Path(path).read_text())
+        sources.append({"file": str(path), "runs": list(run["seconds"]), **run["machine"]})
+        episodes.add(run["episodes_per_scenario"])
+        timings.update(run["seconds"])
+        for key, entry in run["results"].items():
+            results.setdefault(key, {}).update(entry)
+    if len(episodes) != 1:
+        raise SystemExit(f"the runs used different episode counts: {sorted(episodes)}")
+    args.episodes = episodes.pop()
+    _write(args, names, results, timings, {"merged_from": sources})
+
+
 def _pct(entry: dict | None, field: str) -> str:
     return f"{100 * entry[field]:.0f} %" if entry else "-"
 
 
-def _write(args, names, results, timings) -> None:
+def _write(args, names, results, timings, extra: dict | None = None) -> None:
     lines = [
         f"# Scripted experts, {args.episodes} episodes per scenario",
         "",
@@ -136,6 +163,7 @@ def _write(args, names, results, timings) -> None:
         "seconds": timings,
         "mujoco": mujoco.__version__,
         "results": results,
+        **(extra or {}),
     }
     stem = Path(args.out)
     write_results(stem.name, payload, "\n".join(lines), stem.parent)

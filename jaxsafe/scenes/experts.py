@@ -15,7 +15,8 @@ The obstacle-unaware expert is what demonstrations look like: pick, lift 6 cm, a
 line to 5 cm above the place point, place, retreat. It ignores the obstacle, so in level II
 (the obstacle on that line) it runs into it. The obstacle-aware expert (i) travels at a
 height that clears the obstacle's top by 5 cm with the held object hanging below the TCP,
-approaching and leaving every grasp and place vertically, and (ii) turns the hand so that
+approaching and leaving every grasp and place vertically (back up to that height before the
+next leg), and (ii) turns the hand so that
 its finger axis (the hand's long side) is perpendicular to the direction from the object
 to the obstacle, so a neighbouring obstacle (level I) stays clear of the hand.
 """
@@ -109,6 +110,9 @@ def plan(env: tt.Tabletop, state: tt.State, aware: bool) -> Plan:
             lift = above_grasp
             above_place = place + jnp.asarray([0.0, 0.0, _ABOVE], dtype)
             yaw = nan
+        # The aware expert backs off to its travel height before moving on: from 5 cm above
+        # a low place point the next leg would sweep the hand through a tall obstacle.
+        retreat = above_place if aware else place + jnp.asarray([0.0, 0.0, _ABOVE], dtype)
         valid = p.goal_used[g]
         for pos, grip, hold, y in (
             (above_grasp, -1.0, 0, yaw),
@@ -118,7 +122,7 @@ def plan(env: tt.Tabletop, state: tt.State, aware: bool) -> Plan:
             (above_place, 1.0, 0, nan),
             (place, 1.0, 0, nan),
             (place, -1.0, 3, nan),
-            (place + jnp.asarray([0.0, 0.0, _ABOVE], dtype), -1.0, 0, nan),
+            (retreat, -1.0, 0, nan),
         ):
             rows.append((pos, grip, hold, valid, y))
     return Plan(
