@@ -28,7 +28,7 @@ TARGET = 0.8  # the issue's bar: mean obstacle-free success over the 16 tasks
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=6, help="episodes per task and setting")
-    parser.add_argument("--execute", type=int, default=5, help="actions executed per chunk")
+    parser.add_argument("--execute", type=int, default=8, help="actions executed per chunk")
     parser.add_argument("--weights", default=None, help="checkpoint (default: the shipped one)")
     parser.add_argument("--seed", type=int, default=0, help="sampler noise seed")
     parser.add_argument("--slots", type=int, default=2, help="worlds per scenario in the pool")

@@ -746,7 +746,7 @@ def rollout(
     obstacle_free: bool | Sequence[bool],
     key: jax.Array,
     *,
-    execute: int = 5,
+    execute: int = 8,
     num_steps: int = 10,
     method: str = "none",
     config: Any = None,
