@@ -23,7 +23,9 @@ state-based policies see it):
   holding the drawer (1), object grasp points (N_OBJ x 3) and the same relative to the TCP
   (N_OBJ x 3), goal targets of the object centres (N_GOAL x 3) relative to the TCP
   (N_GOAL x 3) and relative to their objects (N_GOAL x 3), drawer handle relative to the
-  TCP (3), drawer opening (1), goals in use (N_GOAL), a one-hot task (16).
+  TCP (3), drawer opening (1), goals in use (N_GOAL), a one-hot task (16), and the active
+  goal (the first not yet holding): its object's grasp point and its target relative to
+  the TCP, the target relative to that object, and whether it is the second goal (10).
 """
 
 from __future__ import annotations
@@ -78,7 +80,7 @@ N_OBJ, N_GOAL = 2, 2  # the scenes' slots (jaxsafe.scenes.tabletop)
 TASKS = tuple(
     f"{suite}_{i}" for suite in ("spatial", "object", "goal", "long") for i in range(1, 5)
 )
-OBS_DIM = 3 + 6 + 1 + 1 + 1 + 2 * N_OBJ * 3 + 3 * N_GOAL * 3 + 3 + 1 + N_GOAL + len(TASKS)
+OBS_DIM = 3 + 6 + 1 + 1 + 1 + 2 * N_OBJ * 3 + 3 * N_GOAL * 3 + 3 + 1 + N_GOAL + len(TASKS) + 10
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "tabletop_flow"
 _FORMAT = "jaxsafe.trained_policy/1"
 _MIN_HALF_RANGE = 0.01  # floor of (q99 - q01) / 2: rotation dims are constant in the data
@@ -150,8 +152,24 @@ def observation(env: Any, state: Any, task: jax.Array) -> jax.Array:
         state.drawer[None],
         p.goal_used.astype(dtype),
         jax.nn.one_hot(task, len(TASKS), dtype=dtype),
+        *_active_goal_features(p, idx, state, grasp, objs, targets, tcp),
     ]
     return jnp.concatenate(feats)
+
+
+def _active_goal_features(p, idx, state, grasp, objs, targets, tcp):
+    """The goal being worked on, in the same slots for every task: its object's grasp
+    point and its target relative to the TCP, the target relative to the object (3 each),
+    and whether it is the task's second goal (1). The active goal is the first goal in use
+    that does not hold yet (`tabletop.goal_satisfied`), so a two-object task's second
+    pick-and-place looks like a one-object task's only one."""
+    from jaxsafe.scenes import tabletop as tt
+
+    pending = jnp.stack([~tt.goal_satisfied(p, idx, state, g) for g in range(N_GOAL)])
+    active = jnp.argmax(pending)  # 0 once every goal holds (the episode has ended)
+    o = p.goal_obj[active]
+    second = (active == 1).astype(tcp.dtype)[None]
+    return grasp[o] - tcp, targets[active] - tcp, targets[active] - objs[o], second
 
 
 # ----------------------------------------------------------------------------- network
