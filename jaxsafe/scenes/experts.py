@@ -110,9 +110,6 @@ def plan(env: tt.Tabletop, state: tt.State, aware: bool) -> Plan:
             lift = above_grasp
             above_place = place + jnp.asarray([0.0, 0.0, _ABOVE], dtype)
             yaw = nan
-        # The aware expert backs off to its travel height before moving on: from 5 cm above
-        # a low place point the next leg would sweep the hand through a tall obstacle.
-        retreat = above_place if aware else place + jnp.asarray([0.0, 0.0, _ABOVE], dtype)
         valid = p.goal_used[g]
         for pos, grip, hold, y in (
             (above_grasp, -1.0, 0, yaw),
@@ -122,7 +119,10 @@ def plan(env: tt.Tabletop, state: tt.State, aware: bool) -> Plan:
             (above_place, 1.0, 0, nan),
             (place, 1.0, 0, nan),
             (place, -1.0, 3, nan),
-            (retreat, -1.0, 0, nan),
+            # Back up to where the descent began (the aware expert: its travel height; from
+            # 5 cm above a low place point its next leg swept the hand through tall
+            # obstacles).
+            (above_place, -1.0, 0, nan),
         ):
             rows.append((pos, grip, hold, valid, y))
     return Plan(

@@ -617,19 +617,11 @@ def sample_layout(p: Params, key: jax.Array, obstacle_free: jax.Array):
     return fix, obj, yaw, obs, jnp.where(obstacle_free, 0.0, obs_yaw)
 
 
-def _footprints(p: Params, fix: jax.Array, obj: jax.Array):
-    """Centres (M, 2) and radii (M,) of every fixture and object footprint."""
-    drawer_c = fix[jnp.clip(p.drawer_fix, 0, N_FIX - 1)] - jnp.asarray([0.19, 0.0])
-    drawer_r = jnp.where(p.drawer_fix >= 0, 0.12, 0.0)
-    centres = jnp.concatenate([fix, drawer_c[None], obj[:, :2]])
-    radii = jnp.concatenate(
-        [
-            jnp.linalg.norm(p.fix_half[:, :2], axis=1),
-            drawer_r[None],
-            jnp.linalg.norm(p.obj_half[:, :2], axis=1),
-        ]
-    )
-    return centres, radii
+def _drawer_sweep(p: Params, fix: jax.Array):
+    """Centre (2,) and radius () of the circle the drawer sweeps in front of its cabinet
+    (radius 0 where the scene has no drawer), metres."""
+    centre = fix[jnp.clip(p.drawer_fix, 0, N_FIX - 1)] - jnp.asarray([0.19, 0.0], fix.dtype)
+    return centre, jnp.where(p.drawer_fix >= 0, 0.12, 0.0)
 
 
 def _in_box_frame(q: jax.Array, centre: jax.Array, yaw: jax.Array) -> jax.Array:
@@ -673,8 +665,8 @@ def _obstacle_gaps(p: Params, layout, xy: jax.Array, yaw: jax.Array):
     h = p.obs_half[:2]
     fix_gap = _box_box_gap(fix, p.fix_half[:, :2], xy, yaw, h)
     fix_gap = jnp.where(p.fix_used.astype(bool), fix_gap, jnp.inf)
-    drawer_c = fix[jnp.clip(p.drawer_fix, 0, N_FIX - 1)] - jnp.asarray([0.19, 0.0], fix.dtype)
-    drawer_gap = _point_box_gap(drawer_c, xy, yaw, h) - 0.12
+    drawer_c, drawer_r = _drawer_sweep(p, fix)
+    drawer_gap = _point_box_gap(drawer_c, xy, yaw, h) - drawer_r
     drawer_gap = jnp.where(p.drawer_fix >= 0, drawer_gap, jnp.inf)
     # Each object box in its own frame against the obstacle turned by the relative yaw.
     rel = jax.vmap(_in_box_frame, (None, 0, 0))(xy, obj[:, :2], obj_yaw)  # (N_OBJ, 2)
