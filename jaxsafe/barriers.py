@@ -25,6 +25,7 @@ from jaxsafe import _checks, _pytree, geometry
 __all__ = [
     "SafetyConfig",
     "barrier_values",
+    "barrier_derivatives",
     "cbf_residuals",
     "Mode",
     "ArmTrajectory",
@@ -111,6 +112,38 @@ def barrier_values(
     per_point = jax.vmap(per_obstacle, in_axes=(0, None, None, None))  # over H+1
     return (
         per_point(positions, config.semi_axes, obstacles.centers, obstacles.radii) - config.d_safe
+    )
+
+
+def barrier_derivatives(
+    positions: jax.Array, obstacles: geometry.Spheres, config: SafetyConfig
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Barrier values with their gradients and Hessians in the positions.
+
+    Args:
+      positions: (P, 3) end-effector centres, metres (any number P of points).
+      obstacles: K spheres.
+      config: semi-axes, d_safe and the distance model.
+    Returns:
+      values (P, K) metres, gradients (P, K, 3), Hessians (P, K, 3, 3) per metre. Closed
+      form for the paper's approximate distance, nested forward-mode autodiff otherwise.
+    """
+    if config.distance != "exact":
+        d, grad, hess = geometry.approx_ellipsoid_sphere_distance_derivatives(
+            positions[:, None, :],
+            config.semi_axes,
+            obstacles.centers[None, :, :],
+            obstacles.radii[None, :],
+        )
+        return d - config.d_safe, grad, hess
+
+    def point(p):
+        return barrier_values(p[None], obstacles, config)[0]
+
+    return (
+        jax.vmap(point)(positions),
+        jax.vmap(jax.jacfwd(point))(positions),
+        jax.vmap(jax.jacfwd(jax.jacfwd(point)))(positions),
     )
 
 

@@ -31,6 +31,15 @@ Methods (one interface, fixed static iteration budgets, so they live inside jit/
             only when the violation did not fall to a quarter (a fixed x5-x10 schedule
             makes the multipliers blow up on this problem). Action bounds enter as linear
             constraints.
+  "interior" primal-dual interior point with Mehrotra's predictor-corrector, for the
+            `SingleIntegrator` predictor only: in the points' displacements the problem is
+            banded, so each Newton step is a block-tridiagonal (3x3 blocks) Cholesky, O(H K)
+            instead of the O(m n^2) of a dense step (`jaxsafe._interior`). Every chunk takes
+            about the same number of iterations (median 5, at most 20 by default), so a
+            vmapped batch does not wait for a slow tail as the active-set SQP's does: the
+            throughput choice on the CPU (benchmarks/solver_vs_slsqp.py). Its Newton path
+            can cross to the far side of an obstacle, a farther local optimum, more often
+            than SQP's (1.2 % against 0.2 % of the paper-setting instances).
 
 Status codes (`Status`, one per chunk; diffrax-RESULTS style, the worst that applies):
   SUCCESS          converged: feasible to `feas_tol` and the KKT residual below `tol`.
@@ -66,17 +75,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxsafe import _checks, _implicit, barriers, geometry
+from jaxsafe import _checks, _implicit, _interior, barriers, geometry
 
 __all__ = ["correct", "Correction", "Status", "METHODS", "DEFAULT_METHOD"]
 
-METHODS = ("sqp", "auglag")
+METHODS = ("sqp", "auglag", "interior")
 DEFAULT_METHOD = "sqp"
 _DIFFS = ("implicit", "unrolled")
 # SQP: 10 left 0.2 % of the paper-setting benchmark (and one test instance, 16 needed)
 # short of feasibility; 20 left a chunk SLSQP solves at 5-8e-4 m in the reliability
 # property test (paper instances, gamma down to 0.2); 30 solves it.
-_DEFAULT_ITERS = {"sqp": 30, "auglag": 12}
+# Interior point: 20 passes the KKT test on 99.1 % of the paper-setting benchmark (median 5;
+# 30 adds 0.3 %), and a batch under vmap runs until its slowest chunk stops.
+_DEFAULT_ITERS = {"sqp": 30, "auglag": 12, "interior": 20}
 # Backtracking factors tried in parallel by the line searches (a fixed-cost search).
 _ALPHAS = tuple(0.5**i for i in range(8))
 _ARMIJO = 1e-4
@@ -254,8 +265,13 @@ def _kkt(delta, lam, g, jac, lo, hi):
     """Scaled KKT residual: stationarity delta = clip(J^T lam, lo, hi) relative to
     1 + |delta|_inf, complementarity |lam_i g_i| relative to 1 + |delta|^2 (lam >= 0 holds
     by construction)."""
+    return _kkt_from(delta, lam, g, (jac.T @ lam).reshape(delta.shape), lo, hi)
+
+
+def _kkt_from(delta, lam, g, jt_lam, lo, hi):
+    """`_kkt` given J^T lam (delta's shape) instead of J."""
     flat = delta.reshape(-1)
-    target = jnp.clip(jac.T @ lam, lo.reshape(-1), hi.reshape(-1))
+    target = jnp.clip(jt_lam.reshape(-1), lo.reshape(-1), hi.reshape(-1))
     scale = 1.0 + jnp.max(jnp.abs(flat))
     stat = jnp.max(jnp.abs(flat - target)) / scale
     comp = jnp.max(jnp.abs(lam * g), initial=0.0) / (scale * scale)
@@ -563,7 +579,23 @@ def _auglag(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg):
     return state.delta, state.lam[:m], state.iterations
 
 
-_SOLVERS = {"sqp": _sqp, "auglag": _auglag}
+def _interior_method(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg):
+    return _interior.solve(
+        prob,
+        predictor,
+        opts,
+        delta0,
+        lam0,
+        tol,
+        feas_tol,
+        reg,
+        box=_box,
+        kkt=_kkt_from,
+        iterate=_iterate,
+    )
+
+
+_SOLVERS = {"sqp": _sqp, "auglag": _auglag, "interior": _interior_method}
 
 
 # ----------------------------------------------------------------------------------------
@@ -833,6 +865,12 @@ def _validate(
     _checks.check_type("config", config, barriers.SafetyConfig, "jaxsafe.SafetyConfig")
     from jaxsafe.dynamics import SingleIntegrator  # local: dynamics does not import solvers
 
+    if method == "interior" and not isinstance(predictor, SingleIntegrator):
+        raise ValueError(
+            "method='interior' solves the single integrator's banded problem and needs a "
+            f"jaxsafe.SingleIntegrator predictor; got {type(predictor).__name__}. Use "
+            "method='sqp' or 'auglag' for other predictors."
+        )
     if isinstance(predictor, SingleIntegrator) and _checks.is_concrete(p0):
         _checks.check_shape("p0", p0, (3,))
     _checks.check_finite_tree("p0", p0)
@@ -883,8 +921,9 @@ def correct(
       config: safety parameters; gamma, d_safe, semi_axes are differentiable.
       predictor: `(actions (H, d), p0) -> (H+1, 3)` positions, metres, differentiable by jax.
       mode: "trajectory" (paper) or "single_step". Static.
-      method: "sqp" (default) or "auglag". Static.
-      max_iters: SQP iterations / AL outer iterations (static; 30 / 12 by default).
+      method: "sqp" (default), "auglag" or "interior" (`SingleIntegrator` only). Static.
+      max_iters: SQP iterations / AL outer iterations / interior-point iterations (static;
+        30 / 12 / 20 by default, 30 for the interior point with action bounds).
       init: a previous `Correction` (delta and multipliers) to warm-start from, e.g. the
         previous Euler step's. Same H, K and mode.
       action_bound: () or (3,) > 0: |a[:, :3] + delta| <= action_bound, action units.
@@ -892,10 +931,12 @@ def correct(
       inner_iters: AL inner Gauss-Newton steps per outer step. Static.
       qp_iters: (projected-gradient, active-set) steps of the SQP's dual QP; (0, 6), or
         (0, 15) with action bounds, by default. Static.
-      curvature: SQP only: precondition each QP with the (damped) Hessian of the
+      curvature: SQP: precondition each QP with the (damped) Hessian of the
         Lagrangian (True, default), or project in the plain Euclidean metric (False:
         no factorisations per iteration; converges linearly where the barriers' curvature
-        times the multipliers is small). Static.
+        times the multipliers is small). Interior point: keep the Lagrangian curvature in
+        the Newton matrix where it stays positive definite (True), or Gauss-Newton steps
+        (False). Static.
       tol: KKT tolerance for `converged` (1e-7 float64, 1e-4 float32 by default).
       feas_tol: feasibility tolerance, metres (1e-7 float64, 1e-5 float32 by default).
     Returns:
@@ -905,6 +946,10 @@ def correct(
     """
     if max_iters is None:
         max_iters = _DEFAULT_ITERS.get(method, 10)
+        if method == "interior" and action_bound is not None:
+            # The 6H bound rows start far inside; a binding bound took 23 iterations on the
+            # hard-setting test case.
+            max_iters = 30
     _validate(
         actions, p0, obstacles, config, predictor, mode, method, max_iters, action_bound, diff, init
     )

@@ -214,3 +214,27 @@ def test_pytree_rebuilds_skip_validation():
     grads = jax.grad(clearance)(obs)
     assert isinstance(grads, jaxsafe.Spheres)
     np.testing.assert_allclose(grads.radii, [-1.0, 0.0], atol=1e-6)
+
+
+def test_closed_form_derivatives_match_autodiff(x64):
+    # The interior-point solver's closed-form gradient and Hessian of the paper's distance
+    # against nested autodiff of the distance itself, at random points (float64: both sides
+    # are exact formulas, so agreement to rounding, ~1e-12 relative).
+    rng = np.random.default_rng(4)
+    r = jnp.asarray([0.06, 0.12, 0.11])
+    p = jnp.asarray(rng.uniform(-0.3, 0.3, (64, 3)))
+    c = jnp.asarray(rng.uniform(-0.3, 0.3, (64, 3)))
+    rho = jnp.asarray(rng.uniform(0.01, 0.06, 64))
+    d, grad, hess = geometry.approx_ellipsoid_sphere_distance_derivatives(p, r, c, rho)
+    f = geometry.approx_ellipsoid_sphere_distance
+    np.testing.assert_allclose(d, jax.vmap(f, in_axes=(0, None, 0, 0))(p, r, c, rho), rtol=1e-12)
+    np.testing.assert_allclose(
+        grad, jax.vmap(jax.grad(f), in_axes=(0, None, 0, 0))(p, r, c, rho), rtol=1e-10, atol=1e-12
+    )
+    np.testing.assert_allclose(
+        hess, jax.vmap(jax.hessian(f), in_axes=(0, None, 0, 0))(p, r, c, rho), rtol=1e-9, atol=1e-9
+    )
+    # The degenerate point c = p: the distance's documented value, zero derivatives.
+    d0, g0, h0 = geometry.approx_ellipsoid_sphere_distance_derivatives(p[0], r, p[0], rho[0])
+    np.testing.assert_allclose(d0, f(p[0], r, p[0], rho[0]))
+    assert np.all(np.asarray(g0) == 0) and np.all(np.asarray(h0) == 0)

@@ -22,7 +22,7 @@ _spec = importlib.util.spec_from_file_location("solver_vs_slsqp", _BENCH)
 ref = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(ref)
 
-METHODS = ["sqp", "auglag"]
+METHODS = ["sqp", "auglag", "interior"]
 PREDICTOR_ARGS = dict(dt=0.05, scale=ref.STEP / 0.05)
 
 
@@ -84,7 +84,11 @@ def test_reference_jacobian_matches_jax(x64):
 
 @pytest.mark.parametrize(
     "options",
-    [dict(method="sqp"), dict(method="auglag"), dict(method="sqp", curvature=False)],
+    [
+        dict(method="sqp"),
+        dict(method="auglag"),
+        dict(method="sqp", curvature=False),
+    ],
     ids=["sqp", "auglag", "sqp-euclid"],
 )
 def test_matches_slsqp(x64, options):
@@ -103,6 +107,25 @@ def test_matches_slsqp(x64, options):
         assert int(out.status) in (Status.SUCCESS, Status.MAX_ITERS)
         checked += 1
     assert checked >= 4
+
+
+def test_interior_matches_slsqp_but_may_pass_on_the_far_side(x64):
+    # The interior point is feasible to 1e-6 m wherever SLSQP is, and within 1.01 x its
+    # objective except where its Newton path crosses to the other side of an obstacle, a
+    # farther local optimum (1.2 % of the paper-setting benchmark; 1 of these instances).
+    solve = _jit(method="interior")
+    checked, farther = 0, 0
+    for inst in _same_k(8, 2):
+        x, ok, _ = ref.slsqp(inst, 0.9, 0.01)
+        if not (ok and ref.violation_np(x, inst, 0.9, 0.01) <= 1e-6) or x @ x == 0:
+            continue
+        out = solve(*_problem(inst, jnp.float64))
+        delta = np.asarray(out.delta).reshape(-1)
+        assert ref.violation_np(delta, inst, 0.9, 0.01) <= 1e-6
+        assert int(out.status) in (Status.SUCCESS, Status.MAX_ITERS)
+        farther += int(delta @ delta > 1.01 * (x @ x) + 1e-12)
+        checked += 1
+    assert checked >= 4 and farther <= 1
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -221,8 +244,11 @@ def _grad_case():
     return inst
 
 
-@pytest.mark.parametrize("diff", ["implicit", "unrolled"])
-def test_gradients_match_finite_differences(x64, diff):
+@pytest.mark.parametrize(
+    "method, diff",
+    [("sqp", "implicit"), ("sqp", "unrolled"), ("interior", "implicit"), ("interior", "unrolled")],
+)
+def test_gradients_match_finite_differences(x64, method, diff):
     inst = _grad_case()
     actions, p0, obstacles, _, predictor = _problem(inst, jnp.float64)
     weights = jnp.asarray(np.random.default_rng(7).normal(size=actions.shape))
@@ -235,18 +261,20 @@ def test_gradients_match_finite_differences(x64, diff):
             jaxsafe.Spheres(centers, radii),
             config,
             predictor,
+            method=method,
             diff=diff,
             max_iters=40,
         )
         return jnp.sum(weights * out.actions)
 
     args = (actions, jnp.asarray(0.9), jnp.asarray(0.01), obstacles.centers, obstacles.radii)
-    base = jax.jit(jaxsafe.correct, static_argnames=("max_iters",))(
+    base = jax.jit(jaxsafe.correct, static_argnames=("max_iters", "method"))(
         actions,
         p0,
         obstacles,
         jaxsafe.SafetyConfig(semi_axes=ref.SEMI_AXES),
         predictor,
+        method=method,
         max_iters=40,
     )
     assert int(base.status) == Status.SUCCESS and float(jnp.sum(base.delta**2)) > 0
