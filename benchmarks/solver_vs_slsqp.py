@@ -170,6 +170,7 @@ VARIANTS = {
     "sqp": dict(method="sqp"),
     "sqp-euclid": dict(method="sqp", curvature=False),
     "auglag": dict(method="auglag"),
+    "interior": dict(method="interior"),
 }
 
 
