@@ -84,6 +84,11 @@ def main(argv=None) -> None:
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 64, 1024, 8192])
     parser.add_argument("--methods", nargs="+", default=list(METHODS))
     parser.add_argument("--fields", nargs="+", default=["analytic", "mlp_4x512"])
+    parser.add_argument(
+        "--solver",
+        default=None,
+        help="jaxsafe.correct method of the corrections (default: the sampler's own)",
+    )
     parser.add_argument("--tag", default=None, help="results name suffix (default: backend)")
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args(argv)
@@ -101,6 +106,8 @@ def main(argv=None) -> None:
 
         def one(key, field=field, method=method):
             budget = {"guide_iters": None} if method == "trajectory_full" else {}
+            if args.solver is not None:
+                budget["solver_options"] = {"method": args.solver}
             return jaxsafe.sample(
                 field,
                 key,
@@ -158,11 +165,15 @@ def main(argv=None) -> None:
             lines.append(f"| {f} | {m} | {' | '.join(cells)} |")
     table = (
         f"Chunks per second, per-chunk latency and (in brackets) time relative to unguided, "
-        f"on {backend}:\n\n" + "\n".join(lines)
+        f"on {backend}, corrections by the {args.solver or 'default'} solver:\n\n"
+        + "\n".join(lines)
     )
     write_results(
         f"sampler_throughput_{tag}",
-        {"setting": {"H": H, "d": D, "num_steps": N, "K": 2, "solver": "default"}, "rows": rows},
+        {
+            "setting": {"H": H, "d": D, "num_steps": N, "K": 2, "solver": args.solver or "default"},
+            "rows": rows,
+        },
         table,
         args.out,
     )

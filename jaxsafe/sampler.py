@@ -46,12 +46,28 @@ METHODS = ("none", "single_step", "posthoc_trajectory", "trajectory")
 # (tests/test_sampler.py's random-scene case; `jaxsafe.correct` alone defaults to SQP,
 # which passes its KKT test more often on single solves: benchmarks/solver_vs_slsqp.py).
 SOLVER_METHOD = "auglag"
+# With the single-integrator predictor the corrections default to the interior point: its
+# batch does not wait for a slow tail of chunks, and at batch 1024 with the 4 x 512 MLP the
+# guided sampler ran 3.8x the unguided one's time against 26.5x with the augmented
+# Lagrangian (benchmarks/sampler_throughput.py; see the README).
+SINGLE_INTEGRATOR_SOLVER_METHOD = "interior"
 # Solver iterations of the guidance corrections (every scheduled step but the last). On the
 # point robot (`jaxsafe demo`'s 100 "trajectory" episodes) 3 gave 1 % collisions and 0 %
 # deadlocks against 3 % / 1 % with the full 30 at every step, in a quarter of the time:
 # the next Euler step absorbs an inexact correction, and the last one, at full budget, is
 # what makes the chunk safe.
 GUIDE_ITERS = 3
+# The interior point's guidance budget: after 3 of its iterations the corrections were up
+# to 2.5x the converged ones (its iterates approach the minimum norm from the far side)
+# and the final chunk moved; after 6 they matched the full budget's to 0.01 action units
+# (64 draws of tests/test_sampler.py's scene).
+GUIDE_ITERS_BY_METHOD = {"sqp": GUIDE_ITERS, "auglag": GUIDE_ITERS, "interior": 6}
+
+
+def _default_method(predictor) -> str:
+    if isinstance(predictor, SingleIntegrator):
+        return SINGLE_INTEGRATOR_SOLVER_METHOD
+    return SOLVER_METHOD
 
 
 class Sample(NamedTuple):
@@ -139,12 +155,16 @@ def _validate(
     solver_options,
     guide_iters,
 ):
-    if guide_iters is not None and (
-        not isinstance(guide_iters, (int, np.integer))
-        or isinstance(guide_iters, bool)
-        or guide_iters < 1
+    if (
+        guide_iters is not None
+        and guide_iters != "auto"
+        and (
+            not isinstance(guide_iters, (int, np.integer))
+            or isinstance(guide_iters, bool)
+            or guide_iters < 1
+        )
     ):
-        raise ValueError(f"guide_iters must be a positive int or None; got {guide_iters!r}")
+        raise ValueError(f"guide_iters must be a positive int, None or 'auto'; got {guide_iters!r}")
     if not callable(velocity_fn):
         raise ValueError(f"velocity_fn must be callable; got {type(velocity_fn).__name__}")
     _checks.check_type("obstacles", obstacles, geometry.Spheres, "jaxsafe.Spheres")
@@ -176,7 +196,7 @@ def _validate(
                 f"solver_options has unknown keys {unknown}; expected a subset of {allowed} "
                 f"(sample sets {_OWN_SOLVER_OPTIONS} from its method)"
             )
-        method_name = solver_options.get("method", SOLVER_METHOD)
+        method_name = solver_options.get("method", _default_method(predictor))
         if method_name not in solvers.METHODS:
             raise ValueError(
                 f"solver_options['method'] must be one of {solvers.METHODS}; got {method_name!r}"
@@ -228,7 +248,7 @@ def sample(
     correct_from: int = 0,
     return_trace: bool = False,
     solver_options: dict | None = None,
-    guide_iters: int | None = GUIDE_ITERS,
+    guide_iters: int | None | str = "auto",
 ) -> Sample:
     """Draws one action chunk by safety-guided Euler integration of `velocity_fn`.
 
@@ -248,11 +268,14 @@ def sample(
       correct_from: first Euler step (0-based) corrected by "trajectory".
       return_trace: also return every intermediate chunk (for plots).
       solver_options: keyword options of `jaxsafe.correct` (method, max_iters,
-        action_bound, ...); the method defaults to `SOLVER_METHOD` ("auglag").
+        action_bound, ...); the method defaults to "interior" for a `SingleIntegrator`
+        predictor (`SINGLE_INTEGRATOR_SOLVER_METHOD`), else `SOLVER_METHOD` ("auglag").
       guide_iters: solver iterations (`max_iters`) of the corrections before the last
         Euler step, whose corrections only guide the next denoising step (which absorbs
         them); the last step's correction, which makes the chunk safe, keeps the full
-        budget. Default `GUIDE_ITERS` (3); None uses the full budget at every step.
+        budget. "auto" (default): `GUIDE_ITERS_BY_METHOD` of the solver method (3 for
+        the augmented Lagrangian, 6 for the interior point); None uses the full budget at
+        every step.
         The guidance corrections are differentiated through their iterations
         (`diff="unrolled"`); `solver_options["diff"]` applies to the last one. Static.
     Returns:
@@ -279,7 +302,9 @@ def sample(
         solver_options,
         guide_iters,
     )
-    options = {"method": SOLVER_METHOD, **(solver_options or {})}
+    options = {"method": _default_method(predictor), **(solver_options or {})}
+    if guide_iters == "auto":
+        guide_iters = GUIDE_ITERS_BY_METHOD[options["method"]]
     mode, first = _schedule(method, num_steps, correct_from)
     dtype = jnp.result_type(float)
     x0 = jax.random.normal(key, (horizon, action_dim), dtype) if noise is None else noise

@@ -769,5 +769,7 @@ def test_sharded_over_four_devices_agrees(tmp_path):
     band = N * np.sqrt(3 * H) * 1e-4 * (1 + np.max(norm))
     diff = np.abs(got["sharded_actions"] - got["single_actions"])
     assert np.max(diff) <= band, (np.max(diff), band)
+    # The agreement check means something only if the lanes are farther apart than the
+    # band: lanes more than 2 x band apart cannot be swapped and stay within it.
     lanes_apart = np.abs(got["single_actions"][:, None] - got["single_actions"][None])
-    assert np.min(lanes_apart.max(axis=(2, 3)) + np.eye(LANES) * 1e9) > 10 * band
+    assert np.min(lanes_apart.max(axis=(2, 3)) + np.eye(LANES) * 1e9) > 2 * band

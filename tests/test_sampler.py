@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import jaxsafe
-from jaxsafe import barriers, sampler
+from jaxsafe import barriers, sampler, solvers
 from jaxsafe.policies import GaussianMixture, gaussian_mixture_velocity
 
 H, D, N = 10, 7, 10
@@ -213,9 +213,15 @@ def test_guide_iters_budgets_only_the_guidance_steps():
     budget (the same solver on the same numbers; XLA may fuse the two branches
     differently, so to float32 rounding: 1e-5 action units on O(1) entries)."""
     full = jax.jit(lambda k: _sample("trajectory", k, guide_iters=None))(jax.random.key(3))
+    # The sampler's default solver for this predictor, at its default budget.
+    method = sampler._default_method(PREDICTOR)
+    budget = solvers._DEFAULT_ITERS[method]
     same = jax.jit(
         lambda k: _sample(
-            "trajectory", k, guide_iters=12, solver_options={"method": "auglag", "max_iters": 12}
+            "trajectory",
+            k,
+            guide_iters=budget,
+            solver_options={"method": method, "max_iters": budget},
         )
     )(jax.random.key(3))
     np.testing.assert_allclose(np.asarray(same.actions), np.asarray(full.actions), atol=1e-5)
@@ -251,7 +257,7 @@ def test_field_horizon_mismatch():
         ({"action_dim": 2}, "action_dim must be an int >= 3"),
         ({"correct_from": 10}, r"correct_from must be an int in \[0, num_steps - 1\]"),
         ({"noise": np.zeros((3, 7))}, r"noise must have shape \(10, 7\)"),
-        ({"guide_iters": 0}, "guide_iters must be a positive int or None"),
+        ({"guide_iters": 0}, "guide_iters must be a positive int, None or .auto."),
     ],
 )
 def test_validation(kwargs, match):
