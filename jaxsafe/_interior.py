@@ -21,8 +21,10 @@ Notation (single chunk):
   mu      ()       barrier parameter; the iteration follows s * lam = mu towards 0
 
 One iteration (a primal-dual Newton step on  grad f - J^T lam = 0,  ghat - s = 0,
-s * lam = mu): solve  (T + J^T diag(lam / s) J - sum lam grad^2 ghat) dy = rhs, take the
-fraction-to-boundary step (s, lam > 0), then set mu = 0.1 mean(s * lam). The Lagrangian
+s * lam = mu): factor  T + J^T diag(lam / s) J - sum lam grad^2 ghat  once, solve for the
+affine direction (mu = 0), set mu = (mu_aff / mu)^3 mean(s * lam) (Mehrotra's centring,
+floored at 1e-7 in float32), solve again for the corrected direction, and take the
+fraction-to-boundary steps (s, lam > 0; separate primal and dual lengths). The Lagrangian
 curvature is kept where the Newton matrix stays positive definite (its Cholesky is
 finite) and dropped (a Gauss-Newton step, always positive definite) where not.
 
@@ -39,9 +41,8 @@ import jax.numpy as jnp
 
 from jaxsafe import barriers
 
-# Fraction to the boundary, centring factor and starting barrier parameter (action units).
+# Fraction to the boundary and the starting complementarity s * lam (action units).
 _TAU = 0.995
-_SIGMA = 0.1
 _MU0 = 1.0
 _SLACK_FLOOR = 1.0
 
@@ -326,6 +327,11 @@ def solve(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg, *, box, kkt, 
         hi=hi,
     )
     has_bound = opts.has_bound
+    # The floor trades the inactive rows' multipliers (about mu / s, dropped at the end, so
+    # they bound the stationarity error) against the active rows' lam / s (about lam^2 / mu,
+    # the Newton matrix's conditioning). float32, paper setting: 1e-6 left 3 % of the
+    # instances stalled above the KKT tolerance (2.5e-4), 1e-8 1.8 %, 1e-7 0.6 % (at the
+    # 30-iteration budget; lam / s then reaches 1e7-1e8, near float32's resolution).
     mu_min = jnp.asarray(1e-10 if dtype == jnp.float64 else 1e-7, dtype)
 
     def test(y, lam, g, a):
