@@ -18,7 +18,7 @@ Notation (single chunk):
   A       (H+1, K, 3)  c * grad B_k(p_j) / cbar: row jk's gradient is A[j] on y_j and
                    -(1 - gamma) A[j-1] on y_{j-1}
   s, lam  (m,)     slacks and multipliers of the rows (CBF rows, then hi and lo rows)
-  mu      ()       barrier parameter; the iteration follows s * lam = mu towards 0
+  mu      ()       barrier parameter, set each iteration; s * lam follows it towards 0
 
 One iteration (a primal-dual Newton step on  grad f - J^T lam = 0,  ghat - s = 0,
 s * lam = mu): factor  T + J^T diag(lam / s) J - sum lam grad^2 ghat  once, solve for the
@@ -51,7 +51,6 @@ class _State(NamedTuple):
     y: jax.Array
     s: jax.Array
     lam: jax.Array
-    mu: jax.Array
     iterations: jax.Array
     done: jax.Array
     k: jax.Array
@@ -192,10 +191,6 @@ def _newton_blocks(ch, a, curv, sigma, lam, k, has_bound):
     w = _chain_adjoint(ch, _pad_rows(ch, lam[:m], k))
     curvature = jnp.sum(w[None, None] * curv[:, :, 1:], axis=-1)
     return diag, sub, curvature
-
-
-def _mm(x, y):
-    return [[sum(x[p][r] * y[r][q] for r in range(3)) for q in range(3)] for p in range(3)]
 
 
 def _mmt(x, y):
@@ -388,7 +383,6 @@ def solve(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg, *, box, kkt, 
             y=jnp.where(finite, y, st.y),
             s=jnp.where(finite, s, st.s),
             lam=jnp.where(finite, lam, st.lam),
-            mu=jnp.where(finite, mu, st.mu),
         )
         return new, ok
 
@@ -405,7 +399,6 @@ def solve(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg, *, box, kkt, 
         y0,
         s0,
         lam_start,
-        jnp.asarray(_MU0, dtype),
         jnp.int32(opts.max_iters),
         jnp.asarray(False),
         jnp.int32(0),

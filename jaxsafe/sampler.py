@@ -48,8 +48,9 @@ METHODS = ("none", "single_step", "posthoc_trajectory", "trajectory")
 SOLVER_METHOD = "auglag"
 # With the single-integrator predictor the corrections default to the interior point: its
 # batch does not wait for a slow tail of chunks, and at batch 1024 with the 4 x 512 MLP the
-# guided sampler ran 3.8x the unguided one's time against 26.5x with the augmented
-# Lagrangian (benchmarks/sampler_throughput.py; see the README).
+# guided sampler ran 10.1x the unguided one's time against 26.0x with the augmented
+# Lagrangian, a single chunk 3.15 ms against 6.93 ms (benchmarks/sampler_throughput.py,
+# idle CPU; see the README).
 SINGLE_INTEGRATOR_SOLVER_METHOD = "interior"
 # Solver iterations of the guidance corrections (every scheduled step but the last). On the
 # point robot (`jaxsafe demo`'s 100 "trajectory" episodes) 3 gave 1 % collisions and 0 %
@@ -59,8 +60,9 @@ SINGLE_INTEGRATOR_SOLVER_METHOD = "interior"
 GUIDE_ITERS = 3
 # The interior point's guidance budget: after 3 of its iterations the corrections were up
 # to 2.5x the converged ones (its iterates approach the minimum norm from the far side)
-# and the final chunk moved; after 6 they matched the full budget's to 0.01 action units
-# (64 draws of tests/test_sampler.py's scene).
+# and the final chunks moved (mean |a| 0.386 against 0.369); after 6 the per-step
+# correction norms matched the full budget's to 0.01 (64 draws of tests/test_sampler.py's
+# scene).
 GUIDE_ITERS_BY_METHOD = {"sqp": GUIDE_ITERS, "auglag": GUIDE_ITERS, "interior": 6}
 
 
