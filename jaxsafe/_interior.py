@@ -13,13 +13,6 @@ block tridiagonal (3x3 blocks) and costs O(H K) to form, against O(m n^2) for th
 Gauss-Newton matrix J^T Sigma J of a generic predictor. cbar = mean(c) scales the
 constraints to action units (ghat, and its multipliers, are O(1) for the paper's chunks).
 
-Notation (single chunk):
-  y       (H, 3)   points' displacement in action units;  delta = y - [0; y[:-1]]
-  A       (H+1, K, 3)  c * grad B_k(p_j) / cbar: row jk's gradient is A[j] on y_j and
-                   -(1 - gamma) A[j-1] on y_{j-1}
-  s, lam  (m,)     slacks and multipliers of the rows (CBF rows, then hi and lo rows)
-  mu      ()       barrier parameter, set each iteration; s * lam follows it towards 0
-
 One iteration (a primal-dual Newton step on  grad f - J^T lam = 0,  ghat - s = 0,
 s * lam = mu): factor  T + J^T diag(lam / s) J - sum lam grad^2 ghat  once, solve for the
 affine direction (mu = 0), set mu = (mu_aff / mu)^3 mean(s * lam) (Mehrotra's centring,
@@ -28,18 +21,35 @@ fraction-to-boundary steps (s, lam > 0; separate primal and dual lengths). The L
 curvature is kept where the Newton matrix stays positive definite (its Cholesky is
 finite) and dropped (a Gauss-Newton step, always positive definite) where not.
 
-Every chunk takes the same iterations, so a batch under `vmap` does not wait for its
-slowest member as an active-set method's batch does.
+Layout. The kernel works on component-first arrays with the batch ("lanes") trailing:
+  y, lo, hi   (3, H, *L)        points' displacement, box on delta (action units)
+  pbar        (3, H+1, *L)      the uncorrected trajectory, metres
+  a           (3, H+1, K, *L)   c * grad B_k(p_j) / cbar: row jk's gradient is a[:, j] on
+                                y_j and -(1 - gamma) a[:, j-1] on y_{j-1}
+  curv        3 x 3 lists of (H+1, K, *L): c c^T hess B_k(p_j) / cbar
+  rows        a tuple: CBF rows (Hc, K, *L), then hi - delta and delta - lo (3, H, *L)
+and every contraction over a component or an obstacle is an explicit sum of slices,
+never a reduction over a short axis. Under `vmap` (forward and implicit modes) a batching
+rule moves the batch to the trailing axis and runs the kernel once on the whole batch, so
+every operation is elementwise over long contiguous rows: XLA's CPU backend vectorises
+that, where vmap's batch-first (B, 3, H, K) arrays with sums over K or 3 ran 10-25x
+slower (measured: the Newton blocks at batch 1024, 3.6 us per chunk against 0.14 us).
+With lanes () the same code solves one chunk; unrolled differentiation uses that form
+under the ordinary vmap (custom batching rules have no derivatives).
+
+Every chunk takes its own iterations (a lane stops at the first iterate that passes the
+test and stays frozen), and a batch runs until its slowest lane stops.
 """
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from jaxsafe import barriers
+from jaxsafe import barriers, geometry
 
 # Fraction to the boundary and the starting complementarity s * lam (action units).
 _TAU = 0.995
@@ -49,11 +59,37 @@ _SLACK_FLOOR = 1.0
 
 class _State(NamedTuple):
     y: jax.Array
-    s: jax.Array
-    lam: jax.Array
+    s: tuple
+    lam: tuple
     iterations: jax.Array
     done: jax.Array
     k: jax.Array
+
+
+class _Static(NamedTuple):
+    """The kernel's static settings."""
+
+    h: int
+    k: int
+    hc: int
+    has_bound: bool
+    curvature: bool
+    distance: str
+
+
+class _Chain(NamedTuple):
+    """Everything fixed over the iterations, lanes trailing."""
+
+    pbar: jax.Array  # (3, H+1, *L) metres
+    c: jax.Array  # (3, *L) metres per action unit per step
+    cbar: jax.Array  # (*L)
+    omg: jax.Array  # (*L) 1 - gamma
+    lo: jax.Array  # (3, H, *L) on delta
+    hi: jax.Array
+    centers: jax.Array  # (3, K, *L)
+    radii: jax.Array  # (K, *L)
+    semi_axes: jax.Array  # (3, *L)
+    d_safe: jax.Array  # (*L)
 
 
 def _steps(prob, predictor):
@@ -64,264 +100,316 @@ def _steps(prob, predictor):
     return dp[1] - dp[0]
 
 
-def _shift_down(x):
-    """x_{j-1} at row j, zeros at row 0."""
-    return jnp.concatenate([jnp.zeros_like(x[:1]), x[:-1]], axis=0)
+def _shift_down(x, axis=0):
+    """x_{j-1} at index j along `axis`, zeros at index 0."""
+    x = jnp.moveaxis(x, axis, 0)
+    out = jnp.concatenate([jnp.zeros_like(x[:1]), x[:-1]], axis=0)
+    return jnp.moveaxis(out, 0, axis)
 
 
-def _shift_up(x):
-    """x_{j+1} at row j, zeros at the last row."""
-    return jnp.concatenate([x[1:], jnp.zeros_like(x[:1])], axis=0)
+def _shift_up(x, axis=0):
+    """x_{j+1} at index j along `axis`, zeros at the last index."""
+    x = jnp.moveaxis(x, axis, 0)
+    out = jnp.concatenate([x[1:], jnp.zeros_like(x[:1])], axis=0)
+    return jnp.moveaxis(out, 0, axis)
 
 
 def _diff(y):
-    """delta (H, 3) from y (H, 3)."""
-    return y - _shift_down(y)
+    """delta (3, H, *L) from y (3, H, *L)."""
+    return y - _shift_down(y, 1)
 
 
 def _diff_t(v):
     """D^T v: the adjoint of `_diff`."""
-    return v - _shift_up(v)
+    return v - _shift_up(v, 1)
 
 
-class _Chain(NamedTuple):
-    """Everything fixed over the iterations."""
+def _ksum(x):
+    """Sum over the obstacle axis (axis 1) of (H, K, *L), slice by slice."""
+    return functools.reduce(jnp.add, [x[:, i] for i in range(x.shape[1])])
 
-    pbar: jax.Array  # (H+1, 3)
-    c: jax.Array  # (3,)
-    cbar: jax.Array  # ()
-    omg: jax.Array  # () 1 - gamma
-    hc: int
-    lo: jax.Array  # (H, 3) on delta
-    hi: jax.Array
+
+def _lane_reduce(op, x, lanes):
+    """op (jnp.min, jnp.max, jnp.sum, jnp.all) over every axis but the trailing lanes."""
+    return op(x, axis=tuple(range(x.ndim - len(lanes))))
+
+
+def _rows_reduce(op, combine, rows, lanes):
+    return functools.reduce(combine, [_lane_reduce(op, r, lanes) for r in rows])
+
+
+def _tmap(f, *trees):
+    return tuple(f(*xs) for xs in zip(*trees, strict=True))
 
 
 def _positions(ch, y):
-    return ch.pbar + jnp.concatenate([jnp.zeros_like(y[:1]), ch.c[None, :] * y], axis=0)
+    """(3, H+1, *L) metres."""
+    return ch.pbar + jnp.concatenate([jnp.zeros_like(y[:, :1]), ch.c[:, None] * y], axis=1)
 
 
-def _rows(ch, prob, y, has_bound):
-    """ghat (m,) at y: the Hc*K CBF rows (action units), then hi - delta and delta - lo."""
-    values = barriers.barrier_values(_positions(ch, y), prob.obstacles, prob.config)
-    return _assemble_rows(ch, values, y, has_bound)
+def _barrier_derivatives(ch, st, positions, lanes):
+    """Barrier values (H+1, K, *L), gradients (3 lists) and Hessians (3 x 3 lists) of
+    (H+1, K, *L) in the positions; closed form for the paper's distance."""
+    if st.distance != "exact":
+        v = [ch.centers[i][None] - positions[i][:, None] for i in range(3)]
+        semi = [ch.semi_axes[i] for i in range(3)]
+        d, grad, hess = geometry.approx_distance_derivatives_by_component(v, semi, ch.radii[None])
+        return d - ch.d_safe, grad, hess
+
+    def one(p, centers, radii, semi_axes, d_safe):
+        config = barriers.SafetyConfig(
+            semi_axes=semi_axes, d_safe=d_safe, gamma=jnp.zeros_like(d_safe), distance="exact"
+        )
+        return barriers.barrier_derivatives(p.T, geometry.Spheres(centers.T, radii), config)
+
+    if lanes:
+        one = jax.vmap(one, in_axes=-1, out_axes=-1)
+    values, grads, hessians = one(
+        positions, ch.centers, ch.radii, ch.semi_axes, ch.d_safe
+    )  # (H+1, K, *L), (H+1, K, 3, *L), (H+1, K, 3, 3, *L)
+    grad = [grads[:, :, i] for i in range(3)]
+    hess = [[hessians[:, :, i, j] for j in range(3)] for i in range(3)]
+    return values, grad, hess
 
 
-def _assemble_rows(ch, values, y, has_bound):
-    g = ((values[1:] - ch.omg * values[:-1])[: ch.hc] / ch.cbar).reshape(-1)
-    if has_bound:
-        delta = _diff(y)
-        g = jnp.concatenate([g, (ch.hi - delta).reshape(-1), (delta - ch.lo).reshape(-1)])
-    return g
+def _assemble_rows(ch, st, values, y):
+    cbf = (values[1:] - ch.omg * values[:-1])[: st.hc] / ch.cbar
+    if not st.has_bound:
+        return (cbf,)
+    delta = _diff(y)
+    return (cbf, ch.hi - delta, delta - ch.lo)
 
 
-def _derivatives(ch, prob, y, has_bound):
-    """ghat (m,), the scaled gradients A (3, H+1, K) and Hessians (3, 3, H+1, K)."""
-    values, grads, hessians = barriers.barrier_derivatives(
-        _positions(ch, y), prob.obstacles, prob.config
-    )
-    c = ch.c
-    a = jnp.moveaxis(grads, -1, 0) * (c / ch.cbar)[:, None, None]  # (3, H+1, K)
-    curv = (
-        jnp.moveaxis(hessians, (-2, -1), (0, 1))
-        * (c[:, None] * c[None, :] / ch.cbar)[:, :, None, None]
-    )  # (3, 3, H+1, K)
-    return _assemble_rows(ch, values, y, has_bound), a, curv
+def _derivatives(ch, st, y, lanes):
+    """rows, the scaled gradients a (3, H+1, K, *L) and curvatures (3 x 3 lists)."""
+    values, grad, hess = _barrier_derivatives(ch, st, _positions(ch, y), lanes)
+    scale = ch.c / ch.cbar  # (3, *L)
+    a = jnp.stack([grad[i] * scale[i] for i in range(3)])
+    curv = [[hess[i][j] * (scale[i] * ch.c[j]) for j in range(3)] for i in range(3)]
+    return _assemble_rows(ch, st, values, y), a, curv
 
 
-def _pad_rows(ch, v, k):
-    """(Hc*K,) -> (H, K), zeros beyond Hc."""
-    h = ch.pbar.shape[0] - 1
-    v = v.reshape(ch.hc, k)
-    return jnp.concatenate([v, jnp.zeros((h - ch.hc, k), v.dtype)], axis=0)
+def _pad(st, v):
+    """CBF rows (Hc, K, *L) -> (H, K, *L), zeros beyond Hc."""
+    if st.hc == st.h:
+        return v
+    return jnp.concatenate([v, jnp.zeros((st.h - st.hc,) + v.shape[1:], v.dtype)], axis=0)
 
 
 def _chain_adjoint(ch, v):
-    """w_jk = v_jk - (1 - gamma) v_{j+1,k}: the coefficient of A[j] in J^T v."""
+    """w_jk = v_jk - (1 - gamma) v_{j+1,k}: the coefficient of a[:, j] in J^T v."""
     return v - ch.omg * _shift_up(v)
 
 
-def _jt(ch, a, v, k, has_bound):
-    """J^T v (H, 3) for v (m,); a (3, H+1, K) the scaled gradients, component first."""
-    m = ch.hc * k
-    w = _chain_adjoint(ch, _pad_rows(ch, v[:m], k))  # (H, K)
-    out = jnp.sum(w[None] * a[:, 1:], axis=2).T
-    if has_bound:
-        h = out.shape[0]
-        v_hi = v[m : m + 3 * h].reshape(h, 3)
-        v_lo = v[m + 3 * h :].reshape(h, 3)
-        out = out + _diff_t(v_lo - v_hi)
+def _jt_cbf(ch, st, a, v_cbf):
+    """The CBF rows' part of J^T v, (3, H, *L)."""
+    w = _chain_adjoint(ch, _pad(st, v_cbf))
+    return jnp.stack([_ksum(w * a[i, 1:]) for i in range(3)])
+
+
+def _jt(ch, st, a, v):
+    """J^T v (3, H, *L) for rows v."""
+    out = _jt_cbf(ch, st, a, v[0])
+    if st.has_bound:
+        out = out + _diff_t(v[2] - v[1])
     return out
 
 
-def _jv(ch, a, dy, k, has_bound):
-    """J dy (m,) for dy (H, 3)."""
-    q = jnp.sum(a[:, 1:] * dy.T[:, :, None], axis=0)  # (H, K): A[j] . dy_j
-    rows = (q - ch.omg * _shift_down(q))[: ch.hc].reshape(-1)
-    if has_bound:
-        dd = _diff(dy)
-        rows = jnp.concatenate([rows, (-dd).reshape(-1), dd.reshape(-1)])
-    return rows
+def _jv(ch, st, a, dy):
+    """J dy, rows, for dy (3, H, *L)."""
+    q = sum(a[i, 1:] * dy[i][:, None] for i in range(3))  # (H, K, *L): a[:, j] . dy_j
+    cbf = (q - ch.omg * _shift_down(q))[: st.hc]
+    if not st.has_bound:
+        return (cbf,)
+    dd = _diff(dy)
+    return (cbf, -dd, dd)
 
 
-# The Newton matrix's 3x3 blocks are handled component by component ((3, 3, H) arrays, and
-# nested lists of per-chunk scalars in the factorisation): under vmap every operation is
-# then elementwise over (batch, H, K) or (batch,) arrays, which XLA's CPU backend fuses and
-# vectorises, where (..., 3, 3) trailing axes ran 5-10x slower (measured, batch 1024).
-
-
-def _newton_blocks(ch, a, curv, sigma, lam, k, has_bound):
-    """Diagonal and sub-diagonal (row j, column j-1; j = 0 unused) blocks of
-    T + J^T diag(sigma) J, and the curvature blocks sum_k w_jk curv_jk, each (3, 3, H);
-    a (3, H+1, K), curv (3, 3, H+1, K)."""
-    h = a.shape[1] - 1
-    m = ch.hc * k
-    sig = _pad_rows(ch, sigma[:m], k)  # (H, K)
+def _newton_blocks(ch, st, a, curv, sigma, lam):
+    """Lower triangles of the diagonal blocks and the sub-diagonal blocks (row j, column
+    j-1; j = 0 unused) of T + J^T diag(sigma) J, and the lower triangles of the curvature
+    blocks sum_k w_jk curv_jk: nested lists of (H, *L)."""
+    sig = _pad(st, sigma[0])  # (H, K, *L)
     weight = sig + ch.omg**2 * _shift_up(sig)
-    a1 = a[:, 1:]  # A[j] at row j
-    a0 = a[:, :-1]  # A[j-1] at row j
-    diag = jnp.sum(weight[None, None] * a1[:, None] * a1[None, :], axis=-1)
-    sub = -ch.omg * jnp.sum(sig[None, None] * a1[:, None] * a0[None, :], axis=-1)
+    a1 = a[:, 1:]  # a[:, j] at row j
+    a0 = a[:, :-1]  # a[:, j-1] at row j
+    wa1 = [weight * a1[i] for i in range(3)]
+    sa1 = [sig * a1[i] for i in range(3)]
+    diag = [[_ksum(wa1[i] * a1[j]) for j in range(i + 1)] for i in range(3)]
+    sub = [[-ch.omg * _ksum(sa1[i] * a0[j]) for j in range(3)] for i in range(3)]
     # The objective T kron I3, and the bound rows D^T diag(sigma_hi + sigma_lo) D.
-    sb = jnp.ones((3, h), a.dtype)
-    if has_bound:
-        sb = sb + sigma[m : m + 3 * h].reshape(h, 3).T + sigma[m + 3 * h :].reshape(h, 3).T
-    eye3 = jnp.eye(3, dtype=a.dtype)[:, :, None]
-    diag = diag + eye3 * (sb + _shift_up(sb.T).T)[:, None, :]
-    sub = sub - eye3 * sb[:, None, :]
-    w = _chain_adjoint(ch, _pad_rows(ch, lam[:m], k))
-    curvature = jnp.sum(w[None, None] * curv[:, :, 1:], axis=-1)
+    if st.has_bound:
+        sb = 1.0 + sigma[1] + sigma[2]  # (3, H, *L)
+    else:
+        sb = jnp.ones_like(a1[:, :, 0])
+    for i in range(3):
+        diag[i][i] = diag[i][i] + sb[i] + _shift_up(sb[i])
+        sub[i][i] = sub[i][i] - sb[i]
+    w = _chain_adjoint(ch, _pad(st, lam[0]))
+    curvature = [[_ksum(w * curv[i][j][1:]) for j in range(i + 1)] for i in range(3)]
     return diag, sub, curvature
 
 
-def _mmt(x, y):
-    """x y^T."""
-    return [[sum(x[p][r] * y[q][r] for r in range(3)) for q in range(3)] for p in range(3)]
-
-
-def _mv(x, v):
-    return [sum(x[p][r] * v[r] for r in range(3)) for p in range(3)]
-
-
-def _mtv(x, v):
-    return [sum(x[r][p] * v[r] for r in range(3)) for p in range(3)]
-
-
 def _chol3_inv(m):
-    """L^{-1} for the Cholesky factor L of a symmetric 3x3 m (nested lists), in closed
-    form; NaN where m is not positive definite."""
+    """L^{-1} for the Cholesky factor L of a symmetric 3x3 m (lower triangle as nested
+    lists), in closed form; lower triangle as nested lists. NaN where m is not positive
+    definite."""
     l00 = jnp.sqrt(m[0][0])
     l10 = m[1][0] / l00
     l20 = m[2][0] / l00
     l11 = jnp.sqrt(m[1][1] - l10 * l10)
     l21 = (m[2][1] - l20 * l10) / l11
     l22 = jnp.sqrt(m[2][2] - l20 * l20 - l21 * l21)
-    zero = jnp.zeros_like(l00)
     i00, i11, i22 = 1.0 / l00, 1.0 / l11, 1.0 / l22
     i10 = -l10 * i00 * i11
     i21 = -l21 * i11 * i22
     i20 = (l10 * l21 - l11 * l20) * i00 * i11 * i22
-    return [[i00, zero, zero], [i10, i11, zero], [i20, i21, i22]]
-
-
-def _entries(x):
-    """(3, 3) array -> nested lists of its scalars."""
-    return [[x[p, q] for q in range(3)] for p in range(3)]
-
-
-def _array(x):
-    return jnp.stack([jnp.stack(row) for row in x])
+    return [[i00], [i10, i11], [i20, i21, i22]]
 
 
 def _block_cholesky(diag, sub):
-    """Block Cholesky of the symmetric block-tridiagonal matrix with diagonal blocks
-    diag[:, :, j] and sub-diagonal blocks sub[:, :, j] at (j, j-1): per block j the
-    inverse diagonal factor Linv_j and the sub-diagonal factor B_j = sub_j Linv_{j-1}^T,
-    each (H, 3, 3). A scan over the blocks, whose body works on per-chunk scalars."""
+    """Block Cholesky of the symmetric block-tridiagonal matrix with diagonal blocks diag
+    and sub-diagonal blocks sub (row j, column j-1): per block j the inverse diagonal factor
+    Linv_j (lower triangle) and the sub-diagonal factor B_j = sub_j Linv_{j-1}^T, nested
+    lists of (H, *L). A scan over the blocks whose body works on per-lane scalars."""
 
     def stage(linv_prev, blocks):
         d, e = blocks
-        b = _mmt(_entries(e), _entries(linv_prev))
-        bbt = _mmt(b, b)
-        dd = _entries(d)
-        linv = _array(_chol3_inv([[dd[p][q] - bbt[p][q] for q in range(3)] for p in range(3)]))
-        return linv, (linv, _array(b))
+        # b = e Linv_prev^T, with Linv_prev lower triangular.
+        b = [
+            [sum(e[p][r] * linv_prev[q][r] for r in range(q + 1)) for q in range(3)]
+            for p in range(3)
+        ]
+        m = [
+            [d[p][q] - sum(b[p][r] * b[q][r] for r in range(3)) for q in range(p + 1)]
+            for p in range(3)
+        ]
+        linv = _chol3_inv(m)
+        return linv, (linv, b)
 
-    sub = sub.at[:, :, 0].set(0.0)
-    xs = (jnp.moveaxis(diag, -1, 0), jnp.moveaxis(sub, -1, 0))
-    _, (linv, bs) = jax.lax.scan(stage, jnp.zeros_like(diag[:, :, 0]), xs)
+    sub = [[x.at[0].set(0.0) for x in row] for row in sub]
+    zero = jnp.zeros_like(diag[0][0][0])
+    init = [[zero] * (p + 1) for p in range(3)]
+    _, (linv, bs) = jax.lax.scan(stage, init, (diag, sub))
     return linv, bs
 
 
 def _block_solve(factors, rhs):
-    """Solves (L L^T) x = rhs (H, 3) with the factors of `_block_cholesky`."""
+    """Solves (L L^T) x = rhs (3, H, *L) with the factors of `_block_cholesky`."""
     linv, bs = factors
 
     def forward(z_prev, xs):
         li, b, r = xs
-        bz = _mv(_entries(b), [z_prev[c] for c in range(3)])
-        z = jnp.stack(_mv(_entries(li), [r[c] - bz[c] for c in range(3)]))
+        t = [r[p] - sum(b[p][q] * z_prev[q] for q in range(3)) for p in range(3)]
+        z = [sum(li[p][q] * t[q] for q in range(p + 1)) for p in range(3)]
         return z, z
 
-    _, z = jax.lax.scan(forward, jnp.zeros_like(rhs[0]), (linv, bs, rhs))
-    b_next = jnp.concatenate([bs[1:], jnp.zeros_like(bs[:1])], axis=0)
+    zero = jnp.zeros_like(rhs[0, 0])
+    _, z = jax.lax.scan(forward, [zero] * 3, (linv, bs, [rhs[i] for i in range(3)]))
+    b_next = [[_shift_up(x) for x in row] for row in bs]
 
     def backward(x_next, xs):
         li, b, zj = xs
-        bx = _mtv(_entries(b), [x_next[c] for c in range(3)])
-        x = jnp.stack(_mtv(_entries(li), [zj[c] - bx[c] for c in range(3)]))
+        t = [zj[p] - sum(b[q][p] * x_next[q] for q in range(3)) for p in range(3)]
+        x = [sum(li[q][p] * t[q] for q in range(p, 3)) for p in range(3)]
         return x, x
 
-    _, x = jax.lax.scan(backward, jnp.zeros_like(rhs[0]), (linv, b_next, z), reverse=True)
-    return x
+    _, x = jax.lax.scan(backward, [zero] * 3, (linv, b_next, z), reverse=True)
+    return jnp.stack(x)
 
 
-def _factor(diag, sub, curvature, use_curvature):
+def _factor(diag, sub, curvature, use_curvature, lanes):
     """Factors of the Newton matrix with the Lagrangian curvature, or without it (a
-    Gauss-Newton matrix, positive definite) where that is not positive definite."""
+    Gauss-Newton matrix, positive definite) in the lanes where that is not positive
+    definite."""
     if not use_curvature:
         return _block_cholesky(diag, sub)
+    with_curv = [
+        [d - c for d, c in zip(dr, cr, strict=True)] for dr, cr in zip(diag, curvature, strict=True)
+    ]
     # The test factorisation is held out of derivatives and the kept one is recomputed on
     # the chosen matrix: selecting between two factorisations, one of them NaN, would give
     # NaN derivatives (the unselected branch's cotangent is 0 * NaN) in unrolled mode.
-    trial = _block_cholesky(jax.lax.stop_gradient(diag - curvature), jax.lax.stop_gradient(sub))
-    ok = jnp.all(jnp.isfinite(trial[0]))
-    return _block_cholesky(jnp.where(ok, diag - curvature, diag), sub)
-
-
-def _max_step(x, dx):
-    """Largest alpha <= 1 with x + alpha dx >= (1 - tau) x."""
-    ratio = jnp.where(dx < 0, -_TAU * x / jnp.where(dx < 0, dx, -1.0), jnp.inf)
-    return jnp.minimum(1.0, jnp.min(ratio, initial=jnp.inf))
-
-
-def solve(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg, *, box, kkt, iterate):
-    """The interior-point method behind `jaxsafe.correct(method="interior")`.
-
-    `box(prob) -> (lo, hi)`, `kkt(delta, lam, g, jt_lam, lo, hi)` and `iterate(step,
-    state, opts)` come from `jaxsafe.solvers` (one definition each of the box, the
-    convergence test and the early-stopping loop). Returns
-    delta (H, 3), the CBF multipliers (m,) for g in metres (zero off the active set), and
-    the iteration at which the test first passed.
-    """
-    del reg
-    dtype = delta0.dtype
-    lo, hi = box(prob)
-    k = prob.obstacles.centers.shape[0]
-    h = delta0.shape[0]
-    hc = h if opts.mode == "trajectory" else 1
-    m = hc * k
-    c = _steps(prob, predictor)
-    cbar = jnp.mean(c)
-    ch = _Chain(
-        pbar=predictor(prob.actions, prob.p0),
-        c=c,
-        cbar=cbar,
-        omg=1.0 - prob.config.gamma,
-        hc=hc,
-        lo=lo,
-        hi=hi,
+    trial, _ = _block_cholesky(jax.lax.stop_gradient(with_curv), jax.lax.stop_gradient(sub))
+    ok = functools.reduce(
+        jnp.logical_and,
+        [_lane_reduce(jnp.all, jnp.isfinite(x), lanes) for row in trial for x in row],
     )
-    has_bound = opts.has_bound
+    chosen = [
+        [jnp.where(ok, wc, d) for wc, d in zip(wr, dr, strict=True)]
+        for wr, dr in zip(with_curv, diag, strict=True)
+    ]
+    return _block_cholesky(chosen, sub)
+
+
+def _max_step(x, dx, lanes):
+    """Largest alpha <= 1 with x + alpha dx >= (1 - tau) x, over all rows, per lane."""
+
+    def one(x, dx):
+        ratio = jnp.where(dx < 0, -_TAU * x / jnp.where(dx < 0, dx, -1.0), jnp.inf)
+        return _lane_reduce(jnp.min, ratio, lanes)
+
+    return jnp.minimum(1.0, functools.reduce(jnp.minimum, _tmap(one, x, dx)))
+
+
+def _cold_multipliers(ch, st, g, a, y):
+    """The closed form for a single active row, lam_i = -(g_i - J_i y) / ||J_i||^2 (in
+    delta), for the most violated CBF row i and zero elsewhere: (Hc, K, *L), action units.
+    In delta the row of point j (1-based) is a_j - (1 - gamma) a_{j-1} on delta_0..delta_{j-2}
+    and a_j on delta_{j-1}."""
+    a1, a0 = a[:, 1:], a[:, :-1]
+    chained = sum((a1[i] - ch.omg * a0[i]) ** 2 for i in range(3))
+    own = sum(a1[i] ** 2 for i in range(3))
+    before = jnp.arange(st.h, dtype=g.dtype).reshape((st.h,) + (1,) * (a1.ndim - 2))
+    norm2 = (before * chained + own)[: st.hc]
+    lam = jnp.maximum(-(g - _jv(ch, st, a, y)[0]), 0.0) / jnp.maximum(
+        norm2, jnp.finfo(g.dtype).tiny
+    )
+    flat = g.reshape((-1,) + g.shape[2:])
+    rows = jnp.arange(flat.shape[0]).reshape((-1,) + (1,) * (flat.ndim - 1))
+    pick = (rows == jnp.argmin(flat, axis=0)).reshape(g.shape)
+    return jnp.where(pick, lam, 0.0)
+
+
+def _kernel(*args):
+    """`_solve_lanes`, with per-lane scalars (*L) broadcasting against (..., *L) arrays by
+    their trailing axes: the layout's intent, so numpy rank promotion is allowed here even
+    where a user (or the tests) set `jax_numpy_rank_promotion="raise"`."""
+    with jax.numpy_rank_promotion("allow"):
+        return _solve_lanes(*args)
+
+
+def _solve_lanes(
+    st,
+    kkt,
+    iterate,
+    opts,
+    pbar,
+    c,
+    omg,
+    lo,
+    hi,
+    centers,
+    radii,
+    semi_axes,
+    d_safe,
+    delta0,
+    lam0,
+    tol,
+    feas_tol,
+):
+    """The solve on kernel-layout arrays (module docstring), lanes trailing.
+
+    Returns delta (3, H, *L), the CBF multipliers (Hc, K, *L) for g in metres (zero off the
+    active set), the iteration (*L) at which the test first passed, and at the answer the
+    violation (metres; action units for the bounds) and the KKT residual (*L). All-zero
+    multipliers lam0 ask for the cold start (`_cold_multipliers`).
+    """
+    lanes = omg.shape
+    dtype = pbar.dtype
+    cbar = (c[0] + c[1] + c[2]) / 3.0
+    ch = _Chain(pbar, c, cbar, omg, lo, hi, centers, radii, semi_axes, d_safe)
+    num_rows = st.hc * st.k + (6 * st.h if st.has_bound else 0)
     # The floor trades the inactive rows' multipliers (about mu / s, dropped at the end, so
     # they bound the stationarity error) against the active rows' lam / s (about lam^2 / mu,
     # the Newton matrix's conditioning). float32, paper setting: 1e-6 left 3 % of the
@@ -329,80 +417,165 @@ def solve(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg, *, box, kkt, 
     # 30-iteration budget; lam / s then reaches 1e7-1e8, near float32's resolution).
     mu_min = jnp.asarray(1e-10 if dtype == jnp.float64 else 1e-7, dtype)
 
-    def test(y, lam, g, a):
-        """The solvers' convergence test at y, with the multipliers of the rows whose
-        slack is below their multiplier (the active set of the barrier path)."""
-        delta = _diff(y)
-        lam_c = lam[:m]
-        lam_metres = lam_c / cbar
+    def reduce(op, combine, rows):
+        return _rows_reduce(op, combine, rows, lanes)
+
+    def measures(y, lam_c, g, a):
+        """The violation (metres and action units) and the solvers' KKT residual at y,
+        given the multipliers lam_c (Hc, K, *L) of the CBF rows whose slack is below their
+        multiplier (the barrier path's active set)."""
         # J_delta^T lam = L^T J_y^T lam (L: the cumulative sum, L^T its reverse).
-        jt_y = _jt(ch, a, jnp.concatenate([lam_c, jnp.zeros_like(lam[m:])]), k, has_bound)
-        jt_delta = jnp.cumsum(jt_y[::-1], axis=0)[::-1]
-        viol = jnp.max(jnp.maximum(-g[:m] * cbar, 0.0), initial=0.0)
-        if has_bound:
-            viol = jnp.maximum(viol, jnp.max(jnp.maximum(-g[m:], 0.0), initial=0.0))
-        return (viol <= feas_tol) & (kkt(delta, lam_metres, g[:m] * cbar, jt_delta, lo, hi) <= tol)
+        jt_y = _jt_cbf(ch, st, a, lam_c)
+        jt_delta = jnp.cumsum(jt_y[:, ::-1], axis=1)[:, ::-1]
+        viol = reduce(jnp.max, jnp.maximum, (jnp.maximum(-g[0] * cbar, 0.0),))
+        if st.has_bound:
+            viol = jnp.maximum(viol, reduce(jnp.max, jnp.maximum, _tmap(jnp.negative, g[1:])))
+        res = kkt(_diff(y), lam_c / cbar, g[0] * cbar, jt_delta, lo, hi, lanes=lanes)
+        return viol, res
+
+    def test(y, lam_c, g, a):
+        viol, res = measures(y, lam_c, g, a)
+        return (viol <= feas_tol) & (res <= tol)
 
     def active(lam, s):
         return jnp.where(lam > s, lam, 0.0)
 
-    def step(st):
-        g, a, curv = _derivatives(ch, prob, st.y, has_bound)
-        ok = test(st.y, active(st.lam, st.s), g, a)
+    def step(state):
+        g, a, curv = _derivatives(ch, st, state.y, lanes)
+        ok = test(state.y, active(state.lam[0], state.s[0]), g, a)
         # Slack reset: a row the step left more satisfied than its slack says gets it back.
-        s0 = jnp.maximum(st.s, g)
-        sigma = st.lam / s0
-        diag, sub, curvature = _newton_blocks(ch, a, curv, sigma, st.lam, k, has_bound)
-        factors = _factor(diag, sub, curvature, opts.curvature)
-        grad_f = _diff_t(_diff(st.y))
-        r_p = g - s0
+        s0 = _tmap(jnp.maximum, state.s, g)
+        lam = state.lam
+        sigma = _tmap(jnp.divide, lam, s0)
+        diag, sub, curvature = _newton_blocks(ch, st, a, curv, sigma, lam)
+        factors = _factor(diag, sub, curvature, st.curvature, lanes)
+        grad_f = _diff_t(_diff(state.y))
+        r_p = _tmap(jnp.subtract, g, s0)
 
         def direction(target):
-            """Newton direction for complementarity  s lam -> target (m,)."""
-            rhs = -grad_f + _jt(ch, a, target / s0 - sigma * r_p, k, has_bound)
-            dy = _block_solve(factors, rhs)
-            ds = _jv(ch, a, dy, k, has_bound) + r_p
-            dlam = target / s0 - st.lam - sigma * ds
+            """Newton direction for complementarity  s lam -> target (rows)."""
+            v = _tmap(lambda t, s, sg, r: t / s - sg * r, target, s0, sigma, r_p)
+            dy = _block_solve(factors, _jt(ch, st, a, v) - grad_f)
+            ds = _tmap(jnp.add, _jv(ch, st, a, dy), r_p)
+            dlam = _tmap(lambda t, s, lm, sg, d: t / s - lm - sg * d, target, s0, lam, sigma, ds)
             return dy, ds, dlam
 
         # Mehrotra predictor-corrector: the affine step (target 0) sets the centring.
-        _, ds_a, dlam_a = direction(jnp.zeros_like(s0))
-        ap, ad = _max_step(s0, ds_a), _max_step(st.lam, dlam_a)
-        mu_now = jnp.mean(s0 * st.lam)
-        mu_aff = jnp.mean((s0 + ap * ds_a) * (st.lam + ad * dlam_a))
+        _, ds_a, dlam_a = direction(_tmap(jnp.zeros_like, s0))
+        ap, ad = _max_step(s0, ds_a, lanes), _max_step(lam, dlam_a, lanes)
+        mu_now = reduce(jnp.sum, jnp.add, _tmap(jnp.multiply, s0, lam)) / num_rows
+        mu_aff = (
+            reduce(
+                jnp.sum,
+                jnp.add,
+                _tmap(lambda s, d, lm, dl: (s + ap * d) * (lm + ad * dl), s0, ds_a, lam, dlam_a),
+            )
+            / num_rows
+        )
         centring = jnp.clip(mu_aff / jnp.maximum(mu_now, jnp.finfo(dtype).tiny), 0.0, 1.0) ** 3
         mu = jnp.maximum(centring * mu_now, mu_min)
-        dy, ds, dlam = direction(mu - ds_a * dlam_a)
-        alpha_p = _max_step(s0, ds)
-        alpha_d = _max_step(st.lam, dlam)
-        y = st.y + alpha_p * dy
-        s = s0 + alpha_p * ds
-        lam = st.lam + alpha_d * dlam
-        finite = jnp.all(jnp.isfinite(y)) & jnp.all(jnp.isfinite(s)) & jnp.all(jnp.isfinite(lam))
-        new = st._replace(
-            y=jnp.where(finite, y, st.y),
-            s=jnp.where(finite, s, st.s),
-            lam=jnp.where(finite, lam, st.lam),
+        dy, ds, dlam = direction(_tmap(lambda d, dl: mu - d * dl, ds_a, dlam_a))
+        alpha_p = _max_step(s0, ds, lanes)
+        alpha_d = _max_step(lam, dlam, lanes)
+        y = state.y + alpha_p * dy
+        s = _tmap(lambda x, d: x + alpha_p * d, s0, ds)
+        lam_new = _tmap(lambda x, d: x + alpha_d * d, lam, dlam)
+        finite = functools.reduce(
+            jnp.logical_and,
+            [_lane_reduce(jnp.all, jnp.isfinite(x), lanes) for x in (y, *s, *lam_new)],
+        )
+        keep = functools.partial(jnp.where, finite)
+        new = state._replace(
+            y=keep(y, state.y),
+            s=_tmap(keep, s, state.s),
+            lam=_tmap(keep, lam_new, state.lam),
         )
         return new, ok
 
-    y0 = jnp.cumsum(delta0, axis=0)
-    g0 = _rows(ch, prob, y0, has_bound)
+    y0 = jnp.cumsum(delta0, axis=1)
+    g0, a0, _ = _derivatives(ch, st, y0, lanes)
+    lam_c = jnp.where(
+        _lane_reduce(jnp.all, lam0 == 0, lanes),
+        _cold_multipliers(ch, st, g0[0], a0, y0),
+        lam0 * cbar,
+    )
     # Rows given a multiplier (a warm start, or the cold start's closed form for the most
     # violated row) start near active: slack max(g, 1e-3 lam), so that a solution given as
     # `init` passes the test at once; the others start well inside, s lam = _MU0.
-    lam_init = jnp.zeros_like(g0).at[:m].set(lam0 * cbar)
-    warm = lam_init > 0
-    s0 = jnp.where(warm, jnp.maximum(g0, 1e-3 * lam_init), jnp.maximum(g0, _SLACK_FLOOR))
-    lam_start = jnp.where(warm, lam_init, _MU0 / s0)
+    lam_init = (lam_c,) + tuple(jnp.zeros_like(x) for x in g0[1:])
+    s_init = _tmap(
+        lambda gi, li: jnp.where(li > 0, jnp.maximum(gi, 1e-3 * li), jnp.maximum(gi, _SLACK_FLOOR)),
+        g0,
+        lam_init,
+    )
+    lam_start = _tmap(lambda li, si: jnp.where(li > 0, li, _MU0 / si), lam_init, s_init)
     state = _State(
         y0,
-        s0,
+        s_init,
         lam_start,
-        jnp.int32(opts.max_iters),
-        jnp.asarray(False),
+        jnp.full(lanes, opts.max_iters, jnp.int32),
+        jnp.zeros(lanes, bool),
         jnp.int32(0),
     )
     state = iterate(step, state, opts)
-    lam = active(state.lam, state.s)[:m] / cbar
-    return _diff(state.y), lam, state.iterations
+    lam_c = active(state.lam[0], state.s[0])
+    g, a, _ = _derivatives(ch, st, state.y, lanes)
+    viol, res = measures(state.y, lam_c, g, a)
+    return _diff(state.y), lam_c / cbar, state.iterations, viol, res
+
+
+def _lanes_last(fn):
+    """`fn` on kernel-layout arrays, with a batching rule that moves vmap's batch axis to
+    the trailing lane axis (and back): one kernel call on the whole batch."""
+    batched_fn = jax.custom_batching.custom_vmap(fn)
+
+    @batched_fn.def_vmap
+    def rule(axis_size, in_batched, *args):
+        moved = [
+            jnp.moveaxis(x, 0, -1) if b else jnp.broadcast_to(x[..., None], x.shape + (axis_size,))
+            for x, b in zip(args, in_batched, strict=True)
+        ]
+        out = fn(*moved)
+        return tuple(jnp.moveaxis(o, -1, 0) for o in out), tuple(True for _ in out)
+
+    return batched_fn
+
+
+def solve(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg, *, box, kkt, iterate):
+    """The interior-point method behind `jaxsafe.correct(method="interior")`.
+
+    `box(prob) -> (lo, hi)`, `kkt(delta, lam, g, jt_lam, lo, hi, lanes=...)` and
+    `iterate(step, state, opts)` come from `jaxsafe.solvers` (one definition each of the
+    box, the convergence test and the early-stopping loop). Returns delta (H, 3), the CBF
+    multipliers (m,) for g in metres (zero off the active set), the iteration at which the
+    test first passed, and the violation and KKT residual at the answer. All-zero `lam0`
+    asks for the cold start.
+    """
+    del reg
+    dtype = delta0.dtype
+    lo, hi = box(prob)
+    k = prob.obstacles.centers.shape[0]
+    h = delta0.shape[0]
+    hc = h if opts.mode == "trajectory" else 1
+    config = prob.config
+    st = _Static(h, k, hc, opts.has_bound, opts.curvature, config.distance)
+    arrays = (
+        predictor(prob.actions, prob.p0).T,
+        _steps(prob, predictor),
+        jnp.asarray(1.0 - config.gamma, dtype),
+        lo.T,
+        hi.T,
+        prob.obstacles.centers.T,
+        prob.obstacles.radii,
+        jnp.asarray(config.semi_axes, dtype),
+        jnp.asarray(config.d_safe, dtype),
+        delta0.T,
+        lam0.reshape(hc, k),
+        jnp.asarray(tol, dtype),
+        jnp.asarray(feas_tol, dtype),
+    )
+    run = functools.partial(_kernel, st, kkt, iterate, opts)
+    if opts.diff != "unrolled":
+        run = _lanes_last(run)
+    delta, lam, iterations, viol, res = run(*arrays)
+    return delta.T, lam.reshape(-1), iterations, viol, res

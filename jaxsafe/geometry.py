@@ -122,29 +122,45 @@ def approx_ellipsoid_sphere_distance_derivatives(
       the value of `approx_ellipsoid_sphere_distance` with zero derivatives.
     """
     v = center - p
-    sq = jnp.sum(v * v, axis=-1)
+    d, grad, hess = approx_distance_derivatives_by_component(
+        [v[..., i] for i in range(3)], [semi_axes[i] for i in range(3)], radius
+    )
+    return d, jnp.stack(grad, axis=-1), jnp.stack([jnp.stack(row, -1) for row in hess], -2)
+
+
+def approx_distance_derivatives_by_component(v, semi_axes, radius):
+    """The closed form of `approx_ellipsoid_sphere_distance_derivatives`, component by
+    component: v = c - p and semi_axes as lists of three arrays (any broadcastable
+    shapes), radius an array. Returns d, grad (a list of 3) and hess (3 lists of 3).
+
+    Every operation is elementwise over the arrays, with no reduction over a length-3 axis:
+    XLA's CPU backend vectorises that over long batch axes, where sums over a trailing
+    axis of 3 ran several times slower (measured in `jaxsafe._interior`).
+    """
+    inv_r2 = [1.0 / (r * r) for r in semi_axes]
+    sq = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
     at_centre = sq <= 0
     s = jnp.sqrt(jnp.where(at_centre, 1.0, sq))
-    inv_r2 = jnp.broadcast_to(1.0 / (semi_axes * semi_axes), v.shape)
-    t2 = jnp.sum(v * v * inv_r2, axis=-1)
+    t2 = v[0] * v[0] * inv_r2[0] + v[1] * v[1] * inv_r2[1] + v[2] * v[2] * inv_r2[2]
     t = jnp.sqrt(jnp.where(at_centre, 1.0, t2))
-    u = v * inv_r2
+    u = [v[i] * inv_r2[i] for i in range(3)]
     one_minus = 1.0 - 1.0 / t
     t3 = t * t * t
-    d = jnp.where(at_centre, -jnp.min(semi_axes), s - s / t) - radius
-    grad = -(one_minus[..., None] * v / s[..., None] + (s / t3)[..., None] * u)
-    eye = jnp.broadcast_to(jnp.eye(3, dtype=v.dtype), v.shape + (3,))
-    vv = v[..., :, None] * v[..., None, :]
-    vu = v[..., :, None] * u[..., None, :]
-    uu = u[..., :, None] * u[..., None, :]
-    hess = (
-        (one_minus / s)[..., None, None] * (eye - vv / (s * s)[..., None, None])
-        + (vu + jnp.swapaxes(vu, -1, -2)) / (s * t3)[..., None, None]
-        + (s / t3)[..., None, None] * (eye * inv_r2[..., None, :])
-        - (3.0 * s / (t3 * t * t))[..., None, None] * uu
-    )
-    grad = jnp.where(at_centre[..., None], 0.0, grad)
-    hess = jnp.where(at_centre[..., None, None], 0.0, hess)
+    shortest = jnp.minimum(jnp.minimum(semi_axes[0], semi_axes[1]), semi_axes[2])
+    d = jnp.where(at_centre, -shortest, s - s / t) - radius
+    a = one_minus / s
+    b = 1.0 / (s * t3)
+    e = s / t3
+    f = 3.0 * s / (t3 * t * t)
+    keep = ~at_centre
+    grad = [jnp.where(keep, -(a * v[i] + e * u[i]), 0.0) for i in range(3)]
+    hess = [[None] * 3 for _ in range(3)]
+    for i in range(3):
+        for j in range(i + 1):
+            h = -a * v[i] * v[j] / (s * s) + b * (v[i] * u[j] + u[i] * v[j]) - f * u[i] * u[j]
+            if i == j:
+                h = h + a + e * inv_r2[i]
+            hess[i][j] = hess[j][i] = jnp.where(keep, h, 0.0)
     return d, grad, hess
 
 

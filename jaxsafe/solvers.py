@@ -268,13 +268,15 @@ def _kkt(delta, lam, g, jac, lo, hi):
     return _kkt_from(delta, lam, g, (jac.T @ lam).reshape(delta.shape), lo, hi)
 
 
-def _kkt_from(delta, lam, g, jt_lam, lo, hi):
-    """`_kkt` given J^T lam (delta's shape) instead of J."""
-    flat = delta.reshape(-1)
-    target = jnp.clip(jt_lam.reshape(-1), lo.reshape(-1), hi.reshape(-1))
-    scale = 1.0 + jnp.max(jnp.abs(flat))
-    stat = jnp.max(jnp.abs(flat - target)) / scale
-    comp = jnp.max(jnp.abs(lam * g), initial=0.0) / (scale * scale)
+def _kkt_from(delta, lam, g, jt_lam, lo, hi, lanes=()):
+    """`_kkt` given J^T lam (delta's shape) instead of J. With `lanes`, every array's
+    trailing axes of that shape are separate problems, and the residual has that shape."""
+    shape = (-1,) + tuple(lanes)
+    flat = delta.reshape(shape)
+    target = jnp.clip(jt_lam.reshape(shape), lo.reshape(shape), hi.reshape(shape))
+    scale = 1.0 + jnp.max(jnp.abs(flat), axis=0)
+    stat = jnp.max(jnp.abs(flat - target), axis=0) / scale
+    comp = jnp.max(jnp.abs(lam * g).reshape(shape), axis=0, initial=0.0) / (scale * scale)
     return jnp.maximum(stat, comp)
 
 
@@ -436,21 +438,27 @@ def _iterate(step, state, opts):
     `diff="unrolled"` needs reverse-mode through the iterations: a `scan` of the budget
     whose finished steps are a `cond` (skipped unbatched; under vmap a select that freezes
     the finished lanes), which gives the same iterates.
+
+    A state may also hold several problems itself (`jaxsafe._interior`'s lanes): `done`,
+    `iterations` and `ok` then have the lanes' shape, trailing in every other leaf, and the
+    loop runs until every lane has stopped, freezing the finished ones.
     """
 
     def advance(s):
         proposal, ok = step(s)
+        ok = ok | s.done
         kept = jax.tree_util.tree_map(lambda new, old: jnp.where(ok, old, new), proposal, s)
-        return kept._replace(iterations=jnp.where(ok, s.k, s.iterations), done=ok, k=s.k + 1)
+        first = ok & ~s.done
+        return kept._replace(iterations=jnp.where(first, s.k, s.iterations), done=ok, k=s.k + 1)
 
     if opts.diff == "unrolled":
 
         def frozen(s, _):
-            return jax.lax.cond(s.done, lambda t: t, advance, s), None
+            return jax.lax.cond(jnp.all(s.done), lambda t: t, advance, s), None
 
         state, _ = jax.lax.scan(frozen, state, None, length=opts.max_iters)
         return state
-    return jax.lax.while_loop(lambda s: (s.k < opts.max_iters) & ~s.done, advance, state)
+    return jax.lax.while_loop(lambda s: (s.k < opts.max_iters) & ~jnp.all(s.done), advance, state)
 
 
 def _damped(w, iters=24, floor=0.2):
@@ -580,6 +588,8 @@ def _auglag(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg):
 
 
 def _interior_method(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg):
+    """Returns delta, lam, iterations and, computed on its banded structure, the violation
+    and KKT residual at the answer."""
     return _interior.solve(
         prob,
         predictor,
@@ -596,23 +606,31 @@ def _interior_method(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg):
 
 
 _SOLVERS = {"sqp": _sqp, "auglag": _auglag, "interior": _interior_method}
+# Methods that compute their own start (the cold multipliers) and their own violation and
+# KKT residual at the answer: no dense linearisation before or after the solve, which costs
+# about one of their iterations.
+_BANDED = frozenset({"interior"})
 
 
 # ----------------------------------------------------------------------------------------
 # The optimality function for implicit differentiation.
 
 
-def _optimality(predictor_def, mode, z, prob_args):
+def _optimality(predictor_def, mode, reg_rel, z, prob_args):
     """KKT conditions on the active set (see the module docstring), with the regulariser
-    in the linearisation only: the term -reg (lam - stop_gradient(lam)) is zero in value.
-    `reg` travels as the last argument (not closed over: under vmap it is batched)."""
+    in the linearisation only: the term -reg (lam - stop_gradient(lam)) is zero in value,
+    reg = reg_rel max_i ||J_i||^2 at the solution (the system that is solved). The last of
+    `prob_args` is the forward solver's own regulariser, unused here."""
     delta, lam = z
-    reg = jax.lax.stop_gradient(prob_args[-1])
     prob = _problem_from_args(prob_args[:-1])
     predictor = predictor_def(prob.predictor_leaves)
     lo, hi = _box(prob)
     g, vjp = jax.vjp(lambda x: _residuals(prob, predictor, mode, x), delta)
     (jtl,) = vjp(lam)
+    (jac,) = jax.vmap(vjp)(jnp.eye(g.shape[0], dtype=g.dtype))
+    reg = jax.lax.stop_gradient(
+        reg_rel * jnp.maximum(jnp.max(jnp.sum(jac * jac, axis=(1, 2))), jnp.finfo(g.dtype).tiny)
+    )
     jtl_c = jax.lax.stop_gradient(jtl)
     at_hi = jtl_c >= jax.lax.stop_gradient(hi)
     at_lo = jtl_c <= jax.lax.stop_gradient(lo)
@@ -750,47 +768,61 @@ def _solve_at_full_precision(opts, actions, p0, obstacles, config, predictor, in
         delta0 = jnp.clip(zeros, lo, hi)
     else:
         delta0 = jnp.clip(_sanitize(init.delta).astype(dtype), lo, hi)
-    # One linearisation at the start serves the safety test, the cold multipliers and
-    # the regulariser (each used to cost its own: a third of a short solve's time).
-    g_start, jac0 = _linearize(prob, predictor_s, opts.mode, delta0)
-    if init is None:
-        # delta0 = 0 whenever the chunk is inside the box: g_start is g(0) then.
-        safe0 = (jnp.min(g_start) >= 0) & in_box
-        lam0 = _cold_multipliers(g_start, jac0, delta0)
-    else:
+    banded = opts.method in _BANDED
+    warm_lam = None
+    if init is not None:
+        warm_lam = jnp.maximum(_sanitize(init.multipliers).astype(dtype).reshape(-1), 0.0)
+    if banded:
+        # Values only; the method starts itself (zero multipliers ask for its cold start).
         safe0 = (jnp.min(_residuals(prob, predictor_s, opts.mode, zeros)) >= 0) & in_box
-        lam0 = jnp.maximum(_sanitize(init.multipliers).astype(dtype).reshape(-1), 0.0)
+        lam0 = jnp.zeros((hc * k,), dtype) if init is None else warm_lam
+        reg = jnp.zeros((), dtype)
+    else:
+        # One linearisation at the start serves the safety test, the cold multipliers and
+        # the regulariser (each used to cost its own: a third of a short solve's time).
+        g_start, jac0 = _linearize(prob, predictor_s, opts.mode, delta0)
+        if init is None:
+            # delta0 = 0 whenever the chunk is inside the box: g_start is g(0) then.
+            safe0 = (jnp.min(g_start) >= 0) & in_box
+            lam0 = _cold_multipliers(g_start, jac0, delta0)
+        else:
+            safe0 = (jnp.min(_residuals(prob, predictor_s, opts.mode, zeros)) >= 0) & in_box
+            lam0 = warm_lam
+        # Scale-aware regulariser for SQP's reduced systems: relative to the largest
+        # ||J_i||^2.
+        reg = jax.lax.stop_gradient(
+            reg_rel * jnp.maximum(jnp.max(jnp.sum(jac0 * jac0, axis=1)), jnp.finfo(dtype).tiny)
+        )
 
     solver = _SOLVERS[opts.method]
-    # Scale-aware regulariser for the reduced systems: relative to the largest ||J_i||^2.
-    reg = jax.lax.stop_gradient(
-        reg_rel * jnp.maximum(jnp.max(jnp.sum(jac0 * jac0, axis=1)), jnp.finfo(dtype).tiny)
-    )
 
     def run(z0, *args):
         p = _Problem(*args[:-1])
-        d, lam, iters = solver(
-            p, rebuild(p.predictor_leaves), opts, z0[0], z0[1], tol, feas_tol, args[-1]
-        )
-        return (d, lam), iters
+        out = solver(p, rebuild(p.predictor_leaves), opts, z0[0], z0[1], tol, feas_tol, args[-1])
+        return out[:2], out[2:]
 
     args = tuple(prob) + (reg,)
     z0 = (delta0, lam0)
     if opts.diff == "implicit":
         # Positional array pytrees only: jaxopt would trace keyword defaults.
-        opt_fun = lambda z, *a: _optimality(rebuild, opts.mode, z, a)  # noqa: E731
-        (delta, lam), iters = _implicit.custom_root(opt_fun)(
+        opt_fun = lambda z, *a: _optimality(rebuild, opts.mode, reg_rel, z, a)  # noqa: E731
+        (delta, lam), aux = _implicit.custom_root(opt_fun)(
             lambda z, *a: run(jax.lax.stop_gradient(z), *a)
         )(z0, *args)
     else:
-        (delta, lam), iters = run(z0, *args)
+        (delta, lam), aux = run(z0, *args)
 
     delta = jnp.where(safe0, zeros, delta)
     lam = jnp.where(safe0, 0.0, lam)
-    iters = jnp.where(safe0, 0, iters)
-    g, jac = _linearize(prob, predictor_s, opts.mode, delta)
-    viol = _violation(g, delta, lo, hi)
-    kkt = jnp.where(safe0, 0.0, _kkt(delta, lam, g, jac, lo, hi))
+    iters = jnp.where(safe0, 0, aux[0])
+    if banded:
+        # At delta = 0 (safe0) every row holds and the box contains 0.
+        viol = jnp.where(safe0, 0.0, aux[1])
+        kkt = jnp.where(safe0, 0.0, aux[2])
+    else:
+        g, jac = _linearize(prob, predictor_s, opts.mode, delta)
+        viol = _violation(g, delta, lo, hi)
+        kkt = jnp.where(safe0, 0.0, _kkt(delta, lam, g, jac, lo, hi))
     converged = safe0 | ((viol <= feas_tol) & (kkt <= tol))
     return _finish(
         opts,
