@@ -75,6 +75,7 @@ class _Static(NamedTuple):
     has_bound: bool
     curvature: bool
     distance: str
+    unrolled: bool
 
 
 class _Chain(NamedTuple):
@@ -90,6 +91,8 @@ class _Chain(NamedTuple):
     radii: jax.Array  # (K, *L)
     semi_axes: jax.Array  # (3, *L)
     d_safe: jax.Array  # (*L)
+    tol: jax.Array  # (*L) the KKT tolerance
+    feas_tol: jax.Array  # (*L) metres
 
 
 def _steps(prob, predictor):
@@ -122,6 +125,19 @@ def _diff(y):
 def _diff_t(v):
     """D^T v: the adjoint of `_diff`."""
     return v - _shift_up(v, 1)
+
+
+def _cumsum(x, reverse=False):
+    """Cumulative sum along axis 1 (H) of (3, H, *L), slice by slice (jnp.cumsum lowers to
+    a reduce-window that ran several times slower here)."""
+    h = x.shape[1]
+    order = range(h - 1, -1, -1) if reverse else range(h)
+    out = [None] * h
+    total = None
+    for j in order:
+        total = x[:, j] if total is None else total + x[:, j]
+        out[j] = total
+    return jnp.stack(out, axis=1)
 
 
 def _ksum(x):
@@ -318,7 +334,7 @@ def _block_solve(factors, rhs):
     return jnp.stack(x)
 
 
-def _factor(diag, sub, curvature, use_curvature, lanes):
+def _factor(diag, sub, curvature, use_curvature, lanes, unrolled):
     """Factors of the Newton matrix with the Lagrangian curvature, or without it (a
     Gauss-Newton matrix, positive definite) in the lanes where that is not positive
     definite."""
@@ -327,19 +343,30 @@ def _factor(diag, sub, curvature, use_curvature, lanes):
     with_curv = [
         [d - c for d, c in zip(dr, cr, strict=True)] for dr, cr in zip(diag, curvature, strict=True)
     ]
-    # The test factorisation is held out of derivatives and the kept one is recomputed on
-    # the chosen matrix: selecting between two factorisations, one of them NaN, would give
-    # NaN derivatives (the unselected branch's cotangent is 0 * NaN) in unrolled mode.
-    trial, _ = _block_cholesky(jax.lax.stop_gradient(with_curv), jax.lax.stop_gradient(sub))
-    ok = functools.reduce(
-        jnp.logical_and,
-        [_lane_reduce(jnp.all, jnp.isfinite(x), lanes) for row in trial for x in row],
-    )
-    chosen = [
-        [jnp.where(ok, wc, d) for wc, d in zip(wr, dr, strict=True)]
-        for wr, dr in zip(with_curv, diag, strict=True)
-    ]
-    return _block_cholesky(chosen, sub)
+
+    def finite(linv):
+        return functools.reduce(
+            jnp.logical_and,
+            [_lane_reduce(jnp.all, jnp.isfinite(x), lanes) for row in linv for x in row],
+        )
+
+    def chosen(ok):
+        return [
+            [jnp.where(ok, wc, d) for wc, d in zip(wr, dr, strict=True)]
+            for wr, dr in zip(with_curv, diag, strict=True)
+        ]
+
+    if unrolled:
+        # The test factorisation is held out of derivatives and the kept one is recomputed
+        # on the chosen matrix: selecting between two factorisations, one of them NaN, would
+        # give NaN derivatives (the unselected branch's cotangent is 0 * NaN) under vmap.
+        trial, _ = _block_cholesky(jax.lax.stop_gradient(with_curv), jax.lax.stop_gradient(sub))
+        return _block_cholesky(chosen(finite(trial)), sub)
+    # No derivatives through the iterations: keep the trial factors unless a lane failed
+    # (then refactor, Gauss-Newton in the failed lanes only).
+    trial = _block_cholesky(with_curv, sub)
+    ok = finite(trial[0])
+    return jax.lax.cond(jnp.all(ok), lambda: trial, lambda: _block_cholesky(chosen(ok), sub))
 
 
 def _max_step(x, dx, lanes):
@@ -350,6 +377,33 @@ def _max_step(x, dx, lanes):
         return _lane_reduce(jnp.min, ratio, lanes)
 
     return jnp.minimum(1.0, functools.reduce(jnp.minimum, _tmap(one, x, dx)))
+
+
+def _active(lam, s):
+    """The multipliers of the rows whose slack is below their multiplier (the barrier
+    path's active set), zero elsewhere."""
+    return jnp.where(lam > s, lam, 0.0)
+
+
+def _take_lanes(tree, idx):
+    return jax.tree_util.tree_map(lambda x: jnp.take(x, idx, axis=-1), tree)
+
+
+def _put_lanes(tree, idx, part):
+    return jax.tree_util.tree_map(lambda x, p: x.at[..., idx].set(p), tree, part)
+
+
+# Lane compaction: a batch runs until its slowest lane stops, and on the paper's problem the
+# median lane stops after 5-6 iterations but the slowest of 1024 after the whole budget of
+# 20 (p90 9, p99 15). After _STAGES' fractions of the budget, the lanes still running are
+# gathered into a smaller batch of that fraction of the lanes (unfinished lanes first),
+# iterated there and scattered back; lanes that did not fit, if any, finish in a last pass
+# over the whole batch. Every lane's iterates are its own, so the answers are those of the
+# plain loop. Only for batches of at least _COMPACT_MIN_LANES and budgets of at least
+# _COMPACT_MIN_ITERS: each stage compiles another copy of the iteration.
+_STAGES = ((0.3, 1 / 2), (0.5, 1 / 8))  # (budget fraction done, lanes kept after it)
+_COMPACT_MIN_LANES = 512
+_COMPACT_MIN_ITERS = 10
 
 
 def _cold_multipliers(ch, st, g, a, y):
@@ -408,7 +462,7 @@ def _solve_lanes(
     lanes = omg.shape
     dtype = pbar.dtype
     cbar = (c[0] + c[1] + c[2]) / 3.0
-    ch = _Chain(pbar, c, cbar, omg, lo, hi, centers, radii, semi_axes, d_safe)
+    ch = _Chain(pbar, c, cbar, omg, lo, hi, centers, radii, semi_axes, d_safe, tol, feas_tol)
     num_rows = st.hc * st.k + (6 * st.h if st.has_bound else 0)
     # The floor trades the inactive rows' multipliers (about mu / s, dropped at the end, so
     # they bound the stationarity error) against the active rows' lam / s (about lam^2 / mu,
@@ -417,82 +471,92 @@ def _solve_lanes(
     # 30-iteration budget; lam / s then reaches 1e7-1e8, near float32's resolution).
     mu_min = jnp.asarray(1e-10 if dtype == jnp.float64 else 1e-7, dtype)
 
-    def reduce(op, combine, rows):
-        return _rows_reduce(op, combine, rows, lanes)
+    def make_step(ch):
+        """The iteration and the final measures on the chain `ch` (all lanes, or a
+        gathered subset of them)."""
+        lanes = ch.omg.shape
 
-    def measures(y, lam_c, g, a):
-        """The violation (metres and action units) and the solvers' KKT residual at y,
-        given the multipliers lam_c (Hc, K, *L) of the CBF rows whose slack is below their
-        multiplier (the barrier path's active set)."""
-        # J_delta^T lam = L^T J_y^T lam (L: the cumulative sum, L^T its reverse).
-        jt_y = _jt_cbf(ch, st, a, lam_c)
-        jt_delta = jnp.cumsum(jt_y[:, ::-1], axis=1)[:, ::-1]
-        viol = reduce(jnp.max, jnp.maximum, (jnp.maximum(-g[0] * cbar, 0.0),))
-        if st.has_bound:
-            viol = jnp.maximum(viol, reduce(jnp.max, jnp.maximum, _tmap(jnp.negative, g[1:])))
-        res = kkt(_diff(y), lam_c / cbar, g[0] * cbar, jt_delta, lo, hi, lanes=lanes)
-        return viol, res
+        def reduce(op, combine, rows):
+            return _rows_reduce(op, combine, rows, lanes)
 
-    def test(y, lam_c, g, a):
-        viol, res = measures(y, lam_c, g, a)
-        return (viol <= feas_tol) & (res <= tol)
-
-    def active(lam, s):
-        return jnp.where(lam > s, lam, 0.0)
-
-    def step(state):
-        g, a, curv = _derivatives(ch, st, state.y, lanes)
-        ok = test(state.y, active(state.lam[0], state.s[0]), g, a)
-        # Slack reset: a row the step left more satisfied than its slack says gets it back.
-        s0 = _tmap(jnp.maximum, state.s, g)
-        lam = state.lam
-        sigma = _tmap(jnp.divide, lam, s0)
-        diag, sub, curvature = _newton_blocks(ch, st, a, curv, sigma, lam)
-        factors = _factor(diag, sub, curvature, st.curvature, lanes)
-        grad_f = _diff_t(_diff(state.y))
-        r_p = _tmap(jnp.subtract, g, s0)
-
-        def direction(target):
-            """Newton direction for complementarity  s lam -> target (rows)."""
-            v = _tmap(lambda t, s, sg, r: t / s - sg * r, target, s0, sigma, r_p)
-            dy = _block_solve(factors, _jt(ch, st, a, v) - grad_f)
-            ds = _tmap(jnp.add, _jv(ch, st, a, dy), r_p)
-            dlam = _tmap(lambda t, s, lm, sg, d: t / s - lm - sg * d, target, s0, lam, sigma, ds)
-            return dy, ds, dlam
-
-        # Mehrotra predictor-corrector: the affine step (target 0) sets the centring.
-        _, ds_a, dlam_a = direction(_tmap(jnp.zeros_like, s0))
-        ap, ad = _max_step(s0, ds_a, lanes), _max_step(lam, dlam_a, lanes)
-        mu_now = reduce(jnp.sum, jnp.add, _tmap(jnp.multiply, s0, lam)) / num_rows
-        mu_aff = (
-            reduce(
-                jnp.sum,
-                jnp.add,
-                _tmap(lambda s, d, lm, dl: (s + ap * d) * (lm + ad * dl), s0, ds_a, lam, dlam_a),
+        def measures(y, lam_c, g, a):
+            """The violation (metres and action units) and the solvers' KKT residual at y,
+            given the multipliers lam_c (Hc, K, *L) of the CBF rows whose slack is below their
+            multiplier (the barrier path's active set)."""
+            # J_delta^T lam = L^T J_y^T lam (L: the cumulative sum, L^T its reverse).
+            jt_y = _jt_cbf(ch, st, a, lam_c)
+            jt_delta = _cumsum(jt_y, reverse=True)
+            viol = reduce(jnp.max, jnp.maximum, (jnp.maximum(-g[0] * ch.cbar, 0.0),))
+            if st.has_bound:
+                viol = jnp.maximum(viol, reduce(jnp.max, jnp.maximum, _tmap(jnp.negative, g[1:])))
+            res = kkt(
+                _diff(y), lam_c / ch.cbar, g[0] * ch.cbar, jt_delta, ch.lo, ch.hi, lanes=lanes
             )
-            / num_rows
-        )
-        centring = jnp.clip(mu_aff / jnp.maximum(mu_now, jnp.finfo(dtype).tiny), 0.0, 1.0) ** 3
-        mu = jnp.maximum(centring * mu_now, mu_min)
-        dy, ds, dlam = direction(_tmap(lambda d, dl: mu - d * dl, ds_a, dlam_a))
-        alpha_p = _max_step(s0, ds, lanes)
-        alpha_d = _max_step(lam, dlam, lanes)
-        y = state.y + alpha_p * dy
-        s = _tmap(lambda x, d: x + alpha_p * d, s0, ds)
-        lam_new = _tmap(lambda x, d: x + alpha_d * d, lam, dlam)
-        finite = functools.reduce(
-            jnp.logical_and,
-            [_lane_reduce(jnp.all, jnp.isfinite(x), lanes) for x in (y, *s, *lam_new)],
-        )
-        keep = functools.partial(jnp.where, finite)
-        new = state._replace(
-            y=keep(y, state.y),
-            s=_tmap(keep, s, state.s),
-            lam=_tmap(keep, lam_new, state.lam),
-        )
-        return new, ok
+            return viol, res
 
-    y0 = jnp.cumsum(delta0, axis=1)
+        def test(y, lam_c, g, a):
+            viol, res = measures(y, lam_c, g, a)
+            return (viol <= ch.feas_tol) & (res <= ch.tol)
+
+        def step(state):
+            g, a, curv = _derivatives(ch, st, state.y, lanes)
+            ok = test(state.y, _active(state.lam[0], state.s[0]), g, a)
+            # Slack reset: a row the step left more satisfied than its slack says gets it back.
+            s0 = _tmap(jnp.maximum, state.s, g)
+            lam = state.lam
+            sigma = _tmap(jnp.divide, lam, s0)
+            diag, sub, curvature = _newton_blocks(ch, st, a, curv, sigma, lam)
+            factors = _factor(diag, sub, curvature, st.curvature, lanes, st.unrolled)
+            grad_f = _diff_t(_diff(state.y))
+            r_p = _tmap(jnp.subtract, g, s0)
+
+            def direction(target):
+                """Newton direction for complementarity  s lam -> target (rows)."""
+                v = _tmap(lambda t, s, sg, r: t / s - sg * r, target, s0, sigma, r_p)
+                dy = _block_solve(factors, _jt(ch, st, a, v) - grad_f)
+                ds = _tmap(jnp.add, _jv(ch, st, a, dy), r_p)
+                dlam = _tmap(
+                    lambda t, s, lm, sg, d: t / s - lm - sg * d, target, s0, lam, sigma, ds
+                )
+                return dy, ds, dlam
+
+            # Mehrotra predictor-corrector: the affine step (target 0) sets the centring.
+            _, ds_a, dlam_a = direction(_tmap(jnp.zeros_like, s0))
+            ap, ad = _max_step(s0, ds_a, lanes), _max_step(lam, dlam_a, lanes)
+            mu_now = reduce(jnp.sum, jnp.add, _tmap(jnp.multiply, s0, lam)) / num_rows
+            mu_aff = (
+                reduce(
+                    jnp.sum,
+                    jnp.add,
+                    _tmap(
+                        lambda s, d, lm, dl: (s + ap * d) * (lm + ad * dl), s0, ds_a, lam, dlam_a
+                    ),
+                )
+                / num_rows
+            )
+            centring = jnp.clip(mu_aff / jnp.maximum(mu_now, jnp.finfo(dtype).tiny), 0.0, 1.0) ** 3
+            mu = jnp.maximum(centring * mu_now, mu_min)
+            dy, ds, dlam = direction(_tmap(lambda d, dl: mu - d * dl, ds_a, dlam_a))
+            alpha_p = _max_step(s0, ds, lanes)
+            alpha_d = _max_step(lam, dlam, lanes)
+            y = state.y + alpha_p * dy
+            s = _tmap(lambda x, d: x + alpha_p * d, s0, ds)
+            lam_new = _tmap(lambda x, d: x + alpha_d * d, lam, dlam)
+            finite = functools.reduce(
+                jnp.logical_and,
+                [_lane_reduce(jnp.all, jnp.isfinite(x), lanes) for x in (y, *s, *lam_new)],
+            )
+            keep = functools.partial(jnp.where, finite)
+            new = state._replace(
+                y=keep(y, state.y),
+                s=_tmap(keep, s, state.s),
+                lam=_tmap(keep, lam_new, state.lam),
+            )
+            return new, ok
+
+        return step, measures
+
+    y0 = _cumsum(delta0)
     g0, a0, _ = _derivatives(ch, st, y0, lanes)
     lam_c = jnp.where(
         _lane_reduce(jnp.all, lam0 == 0, lanes),
@@ -515,12 +579,27 @@ def _solve_lanes(
         lam_start,
         jnp.full(lanes, opts.max_iters, jnp.int32),
         jnp.zeros(lanes, bool),
-        jnp.int32(0),
+        jnp.zeros(lanes, jnp.int32),
     )
-    state = iterate(step, state, opts)
-    lam_c = active(state.lam[0], state.s[0])
+
+    def run(chain, state, budget):
+        return iterate(make_step(chain)[0], state, opts._replace(max_iters=budget))
+
+    num = lanes[0] if len(lanes) == 1 else 0
+    if num >= _COMPACT_MIN_LANES and opts.max_iters >= _COMPACT_MIN_ITERS and not st.unrolled:
+        state = run(ch, state, round(_STAGES[0][0] * opts.max_iters))
+        for i, (_, keep) in enumerate(_STAGES):
+            end = _STAGES[i + 1][0] if i + 1 < len(_STAGES) else 1.0
+            # Unfinished lanes first (a stable sort of done); finished ones fill the rest.
+            idx = jnp.argsort(state.done.astype(jnp.int32), stable=True)[
+                : max(1, round(keep * num))
+            ]
+            part = run(_take_lanes(ch, idx), _take_lanes(state, idx), round(end * opts.max_iters))
+            state = _put_lanes(state, idx, part)
+    state = run(ch, state, opts.max_iters)
+    lam_c = _active(state.lam[0], state.s[0])
     g, a, _ = _derivatives(ch, st, state.y, lanes)
-    viol, res = measures(state.y, lam_c, g, a)
+    viol, res = make_step(ch)[1](state.y, lam_c, g, a)
     return _diff(state.y), lam_c / cbar, state.iterations, viol, res
 
 
@@ -558,7 +637,7 @@ def solve(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg, *, box, kkt, 
     h = delta0.shape[0]
     hc = h if opts.mode == "trajectory" else 1
     config = prob.config
-    st = _Static(h, k, hc, opts.has_bound, opts.curvature, config.distance)
+    st = _Static(h, k, hc, opts.has_bound, opts.curvature, config.distance, opts.diff == "unrolled")
     arrays = (
         predictor(prob.actions, prob.p0).T,
         _steps(prob, predictor),

@@ -440,25 +440,34 @@ def _iterate(step, state, opts):
     the finished lanes), which gives the same iterates.
 
     A state may also hold several problems itself (`jaxsafe._interior`'s lanes): `done`,
-    `iterations` and `ok` then have the lanes' shape, trailing in every other leaf, and the
-    loop runs until every lane has stopped, freezing the finished ones.
+    `iterations`, `k` and `ok` then have the lanes' shape, trailing in every other leaf, and
+    the loop runs until every lane has stopped, freezing the others. A lane's `k` counts
+    its own steps, so a loop may be resumed with a larger budget (or on a subset of lanes).
     """
+
+    def live(s):
+        return ~s.done & (s.k < opts.max_iters)
 
     def advance(s):
         proposal, ok = step(s)
-        ok = ok | s.done
-        kept = jax.tree_util.tree_map(lambda new, old: jnp.where(ok, old, new), proposal, s)
-        first = ok & ~s.done
-        return kept._replace(iterations=jnp.where(first, s.k, s.iterations), done=ok, k=s.k + 1)
+        running = live(s)
+        passed = ok & running
+        moved = running & ~ok
+        kept = jax.tree_util.tree_map(lambda new, old: jnp.where(moved, new, old), proposal, s)
+        return kept._replace(
+            iterations=jnp.where(passed, s.k, s.iterations),
+            done=s.done | passed,
+            k=jnp.where(moved, s.k + 1, s.k),
+        )
 
     if opts.diff == "unrolled":
 
         def frozen(s, _):
-            return jax.lax.cond(jnp.all(s.done), lambda t: t, advance, s), None
+            return jax.lax.cond(jnp.any(live(s)), advance, lambda t: t, s), None
 
         state, _ = jax.lax.scan(frozen, state, None, length=opts.max_iters)
         return state
-    return jax.lax.while_loop(lambda s: (s.k < opts.max_iters) & ~jnp.all(s.done), advance, state)
+    return jax.lax.while_loop(lambda s: jnp.any(live(s)), advance, state)
 
 
 def _damped(w, iters=24, floor=0.2):

@@ -309,6 +309,37 @@ def test_compiles_once():
     chex.clear_trace_counter()
 
 
+def test_interior_batch_equals_single_calls(x64):
+    # Under vmap the interior point solves the whole batch in one kernel call, lanes
+    # trailing, and from 512 lanes on gathers the lanes still running into smaller batches
+    # after 6 and 10 of its 20 iterations (jaxsafe._interior's compaction). Each lane's
+    # iterates are its own, so a batch must give every instance the answer of its own
+    # single call. The lanes' arithmetic is the same elementwise arithmetic, but XLA may
+    # contract or order it differently when vectorised; a lane then stops on the other
+    # side of the KKT tolerance (1e-7 in float64) and its delta moves by about that, so
+    # 1e-6 action units, far below what mixing up lanes would give (deltas of O(0.1-1)).
+    instances = ref.make_instances(600, "paper", 11)
+    stack = ref._stack(instances, jnp.float64)  # every instance padded to K = 4
+    config = jaxsafe.SafetyConfig(
+        semi_axes=jnp.asarray(ref.SEMI_AXES), d_safe=jnp.asarray(0.01), gamma=jnp.asarray(0.9)
+    )
+    predictor = jaxsafe.SingleIntegrator(**PREDICTOR_ARGS)
+
+    def one(a, p, c, r):
+        return jaxsafe.correct(a, p, jaxsafe.Spheres(c, r), config, predictor, method="interior")
+
+    args = (stack["actions"], stack["p0"], stack["centers"], stack["radii"])
+    batched = jax.jit(jax.vmap(one))(*args)
+    single = jax.jit(one)
+    iterations = np.asarray(batched.iterations)
+    assert (iterations > 10).sum() >= 10  # the compacted stages had lanes to run
+    for i in range(len(instances)):
+        out = single(*(x[i] for x in args))
+        np.testing.assert_allclose(batched.delta[i], out.delta, atol=1e-6, rtol=0)
+        np.testing.assert_allclose(batched.max_violation[i], out.max_violation, atol=1e-9)
+        assert abs(int(batched.iterations[i]) - int(out.iterations)) <= 1
+
+
 def _batch(instances, dtype):
     k = instances[0]["radii"].shape[0]
     assert all(i["radii"].shape[0] == k for i in instances)
