@@ -90,16 +90,25 @@ def approx_ellipsoid_sphere_distance(
       () signed distance. At c = p (a direction-less point) it returns the exact value
       -min(r) - rho with a zero gradient, so values and gradients are finite everywhere.
     """
-    delta = center - p
-    sq = jnp.sum(delta * delta)
+    v = center - p
+    return _approx_distance_by_component(
+        [v[..., i] for i in range(3)], [semi_axes[..., i] for i in range(3)], radius
+    )
+
+
+def _approx_distance_by_component(v, semi_axes, radius):
+    """d = s - s / t - rho with s = ||v||, t = ||v / r|| (the ellipsoid's extent along the
+    ray is s / t), from the components of v = c - p; at v = 0 the shortest axis's extent,
+    -min(r) - rho. Explicit sums over the three components: under vmap a reduction over a
+    trailing axis of 3 ran about 5x slower on XLA's CPU backend (barrier values at batch
+    1024: 0.66 against 0.13 us per chunk)."""
+    sq = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
     at_centre = sq <= 0
-    # Replace the degenerate direction by the shortest axis, where the ray extent is min(r).
-    shortest = jax.nn.one_hot(jnp.argmin(semi_axes), 3, dtype=delta.dtype)
-    direction = jnp.where(at_centre, shortest, delta)
-    dist = jnp.sqrt(jnp.where(at_centre, 1.0, sq))
-    # Extent of the ellipsoid along the ray: ||u|| / ||u / r|| for any u on the ray.
-    extent = jnp.linalg.norm(direction) / jnp.linalg.norm(direction / semi_axes)
-    return jnp.where(at_centre, 0.0, dist) - extent - radius
+    t2 = sum(v[i] * v[i] / (semi_axes[i] * semi_axes[i]) for i in range(3))
+    s = jnp.sqrt(jnp.where(at_centre, 1.0, sq))
+    t = jnp.sqrt(jnp.where(at_centre, 1.0, t2))
+    shortest = jnp.minimum(jnp.minimum(semi_axes[0], semi_axes[1]), semi_axes[2])
+    return jnp.where(at_centre, -shortest, s - s / t) - radius
 
 
 def approx_ellipsoid_sphere_distance_derivatives(

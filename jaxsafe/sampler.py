@@ -58,12 +58,14 @@ SINGLE_INTEGRATOR_SOLVER_METHOD = "interior"
 # the next Euler step absorbs an inexact correction, and the last one, at full budget, is
 # what makes the chunk safe.
 GUIDE_ITERS = 3
-# The interior point's guidance budget: after 3 of its iterations the corrections were up
-# to 2.5x the converged ones (its iterates approach the minimum norm from the far side)
-# and the final chunks moved (mean |a| 0.386 against 0.369); after 6 the per-step
-# correction norms matched the full budget's to 0.01 (64 draws of tests/test_sampler.py's
-# scene).
-GUIDE_ITERS_BY_METHOD = {"sqp": GUIDE_ITERS, "auglag": GUIDE_ITERS, "interior": 6}
+# The interior point's guidance budget is its full budget (None): a short budget has to be
+# differentiated through its iterations (`diff="unrolled"`), which runs the solver under
+# the plain vmap, while converged corrections are differentiated implicitly and run as one
+# batched kernel with lane compaction (`jaxsafe._interior`). The full budget was faster
+# at every size measured (4 x 512 MLP, one pinned core: 0.52 against 0.67 ms per chunk at
+# batch 1024 with a budget of 6, 2.05 against 4.11 ms for one chunk) and its corrections
+# are converged ones (after 3 iterations they were up to 2.5x the converged ones).
+GUIDE_ITERS_BY_METHOD = {"sqp": GUIDE_ITERS, "auglag": GUIDE_ITERS, "interior": None}
 
 
 def _default_method(predictor) -> str:
@@ -276,8 +278,8 @@ def sample(
         Euler step, whose corrections only guide the next denoising step (which absorbs
         them); the last step's correction, which makes the chunk safe, keeps the full
         budget. "auto" (default): `GUIDE_ITERS_BY_METHOD` of the solver method (3 for
-        the augmented Lagrangian, 6 for the interior point); None uses the full budget at
-        every step.
+        the augmented Lagrangian, the full budget for the interior point); None uses the
+        full budget at every step.
         The guidance corrections are differentiated through their iterations
         (`diff="unrolled"`); `solver_options["diff"]` applies to the last one. Static.
     Returns:
