@@ -46,11 +46,14 @@ METHODS = ("none", "single_step", "posthoc_trajectory", "trajectory")
 # (tests/test_sampler.py's random-scene case; `jaxsafe.correct` alone defaults to SQP,
 # which passes its KKT test more often on single solves: benchmarks/solver_vs_slsqp.py).
 SOLVER_METHOD = "auglag"
-# With the single-integrator predictor the corrections default to the interior point: its
-# batch does not wait for a slow tail of chunks, and at batch 1024 with the 4 x 512 MLP the
-# guided sampler ran 10.1x the unguided one's time against 26.0x with the augmented
-# Lagrangian, a single chunk 3.15 ms against 6.93 ms (benchmarks/sampler_throughput.py,
-# idle CPU; see the README).
+# With the single-integrator predictor on the CPU the corrections default to the interior
+# point: at batch 1024 with the 4 x 512 MLP the guided sampler ran 2.1x the unguided one's
+# time against 23.1x with the augmented Lagrangian, a single chunk 2.63 ms against 10.5 ms
+# (benchmarks/sampler_throughput.py, one pinned core; see the README). On a GPU its many
+# small sequential kernels (the block Cholesky's scan over the chunk, the compaction
+# stages) lose to the augmented Lagrangian's dense steps: 6,796 guided chunks/s at batch
+# 1024 on an H200 against 63,677/s for the augmented Lagrangian on an H100, so other
+# backends keep that.
 SINGLE_INTEGRATOR_SOLVER_METHOD = "interior"
 # Solver iterations of the guidance corrections (every scheduled step but the last). On the
 # point robot (`jaxsafe demo`'s 100 "trajectory" episodes) 3 gave 1 % collisions and 0 %
@@ -69,7 +72,7 @@ GUIDE_ITERS_BY_METHOD = {"sqp": GUIDE_ITERS, "auglag": GUIDE_ITERS, "interior": 
 
 
 def _default_method(predictor) -> str:
-    if isinstance(predictor, SingleIntegrator):
+    if isinstance(predictor, SingleIntegrator) and jax.default_backend() == "cpu":
         return SINGLE_INTEGRATOR_SOLVER_METHOD
     return SOLVER_METHOD
 
@@ -273,7 +276,8 @@ def sample(
       return_trace: also return every intermediate chunk (for plots).
       solver_options: keyword options of `jaxsafe.correct` (method, max_iters,
         action_bound, ...); the method defaults to "interior" for a `SingleIntegrator`
-        predictor (`SINGLE_INTEGRATOR_SOLVER_METHOD`), else `SOLVER_METHOD` ("auglag").
+        predictor on the CPU backend (`SINGLE_INTEGRATOR_SOLVER_METHOD`), else
+        `SOLVER_METHOD` ("auglag").
       guide_iters: solver iterations (`max_iters`) of the corrections before the last
         Euler step, whose corrections only guide the next denoising step (which absorbs
         them); the last step's correction, which makes the chunk safe, keeps the full
