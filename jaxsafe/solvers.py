@@ -34,10 +34,11 @@ Methods (one interface, fixed static iteration budgets, so they live inside jit/
   "interior" primal-dual interior point with Mehrotra's predictor-corrector, for the
             `SingleIntegrator` predictor only: in the points' displacements the problem is
             banded, so each Newton step is a block-tridiagonal (3x3 blocks) Cholesky, O(H K)
-            instead of the O(m n^2) of a dense step (`jaxsafe._interior`). Every chunk takes
-            about the same number of iterations (median 5, at most 20 by default), so a
-            vmapped batch does not wait for a slow tail as the active-set SQP's does: the
-            throughput choice on the CPU (benchmarks/solver_vs_slsqp.py). Its Newton path
+            instead of the O(m n^2) of a dense step (`jaxsafe._interior`). Under vmap the
+            batch runs as one kernel call with the batch as the minor axis, and from 512
+            chunks on the chunks still iterating are gathered into smaller batches (lane
+            compaction): the throughput choice on the CPU, about 56x SLSQP at batch 1024
+            (benchmarks/solver_vs_slsqp.py). Its Newton path
             can cross to the far side of an obstacle, a farther local optimum, more often
             than SQP's (1.2 % against 0.2 % of the paper-setting instances).
 
