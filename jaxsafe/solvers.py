@@ -779,30 +779,27 @@ def _solve_at_full_precision(opts, actions, p0, obstacles, config, predictor, in
     else:
         delta0 = jnp.clip(_sanitize(init.delta).astype(dtype), lo, hi)
     banded = opts.method in _BANDED
-    warm_lam = None
-    if init is not None:
-        warm_lam = jnp.maximum(_sanitize(init.multipliers).astype(dtype).reshape(-1), 0.0)
-    if banded:
-        # Values only; the method starts itself (zero multipliers ask for its cold start).
-        safe0 = (jnp.min(_residuals(prob, predictor_s, opts.mode, zeros)) >= 0) & in_box
-        lam0 = jnp.zeros((hc * k,), dtype) if init is None else warm_lam
-        reg = jnp.zeros((), dtype)
-    else:
-        # One linearisation at the start serves the safety test, the cold multipliers and
-        # the regulariser (each used to cost its own: a third of a short solve's time).
+    # The banded methods start themselves (zero multipliers ask for their cold start) and
+    # need no regulariser; the others get one linearisation at the start, which serves the
+    # safety test, the cold multipliers and SQP's regulariser (each used to cost its own: a
+    # third of a short solve's time).
+    reg = jnp.zeros((), dtype)
+    if not banded:
         g_start, jac0 = _linearize(prob, predictor_s, opts.mode, delta0)
-        if init is None:
-            # delta0 = 0 whenever the chunk is inside the box: g_start is g(0) then.
-            safe0 = (jnp.min(g_start) >= 0) & in_box
-            lam0 = _cold_multipliers(g_start, jac0, delta0)
-        else:
-            safe0 = (jnp.min(_residuals(prob, predictor_s, opts.mode, zeros)) >= 0) & in_box
-            lam0 = warm_lam
-        # Scale-aware regulariser for SQP's reduced systems: relative to the largest
-        # ||J_i||^2.
+        # Scale-aware regulariser for SQP's reduced systems: relative to the largest ||J_i||^2.
         reg = jax.lax.stop_gradient(
             reg_rel * jnp.maximum(jnp.max(jnp.sum(jac0 * jac0, axis=1)), jnp.finfo(dtype).tiny)
         )
+    if init is not None:
+        lam0 = jnp.maximum(_sanitize(init.multipliers).astype(dtype).reshape(-1), 0.0)
+    elif banded:
+        lam0 = jnp.zeros((hc * k,), dtype)
+    else:
+        lam0 = _cold_multipliers(g_start, jac0, delta0)
+    # A cold dense start has g(0) already (delta0 = 0 whenever the chunk is inside the box).
+    cold_dense = init is None and not banded
+    g_zero = g_start if cold_dense else _residuals(prob, predictor_s, opts.mode, zeros)
+    safe0 = (jnp.min(g_zero) >= 0) & in_box
 
     solver = _SOLVERS[opts.method]
 
