@@ -10,10 +10,13 @@ Reference: SLSQP with analytic Jacobians (the authors' settings: maxiter 50, fto
 delta = 0, and the best of that and 4 random starts ("best-of-starts").
 Throughput: jit(vmap(correct)) at each batch size, every instance padded to K = 4 (dummy
 obstacles 100 m away), against SLSQP's one-by-one rate on the same machine (BLAS threads 1).
+With --host-devices N the CPU is split into N XLA devices and each batch is sharded over
+them (one per core: XLA runs one device's elementwise loops on one thread).
 
 Run from the repository root:
   python benchmarks/solver_vs_slsqp.py                       # CPU: writes *_cpu.json/.md
   python benchmarks/solver_vs_slsqp.py --batch-sizes 1 64 1024 8192 65536   # e.g. on a GPU
+  python benchmarks/solver_vs_slsqp.py --host-devices 2 --out ...            # both CPU cores
 """
 
 from __future__ import annotations
@@ -200,7 +203,31 @@ def _solver(method, gamma, d_safe, dtype, max_iters=None):
             **VARIANTS[method],
         )
 
-    return jax.jit(jax.vmap(one))
+    batched = jax.vmap(one)
+    devices = jax.devices()
+    if len(devices) == 1:
+        return jax.jit(batched)
+    # Several (host) devices: each solves its share of the batch (shard_map; the solver's
+    # lanes are independent, so no device waits on another's), batches the devices do not
+    # divide on the first device alone.
+    from jax.sharding import Mesh, PartitionSpec
+
+    spec = PartitionSpec("b")
+    sharded = jax.jit(
+        jax.shard_map(
+            batched,
+            mesh=Mesh(np.array(devices), ("b",)),
+            in_specs=spec,
+            out_specs=spec,
+            check_vma=False,
+        )
+    )
+    plain = jax.jit(batched)
+
+    def fn(*args):
+        return (sharded if args[0].shape[0] % len(devices) == 0 else plain)(*args)
+
+    return fn
 
 
 def _solve_all(fn, instances, dtype):
@@ -247,7 +274,20 @@ def main(argv=None):
     parser.add_argument(
         "--note", default="", help="what else ran on the machine (recorded with the results)"
     )
+    parser.add_argument(
+        "--host-devices",
+        type=int,
+        default=1,
+        help="CPU: split the host into this many XLA devices and shard each batch over them "
+        "(shard_map), one per core",
+    )
     args = parser.parse_args(argv)
+    if args.host_devices > 1:
+        # Must be set before jax starts its backend.
+        os.environ["XLA_FLAGS"] = (
+            os.environ.get("XLA_FLAGS", "")
+            + f" --xla_force_host_platform_device_count={args.host_devices}"
+        ).strip()
 
     import jax
 
@@ -360,7 +400,8 @@ def _markdown(report, batch_sizes):
     m = report["machine"]
     lines = [
         f"Machine: {m['platform']}, {m['cpu_count']} CPUs, backend {m['jax_backend']} "
-        f"({', '.join(sorted(set(m['devices'])))}). {m['note']}",
+        f"({len(m['devices'])} x {', '.join(sorted(set(m['devices'])))}"
+        f"{'; XLA_FLAGS ' + m['xla_flags'] if m.get('xla_flags') else ''}). {m['note']}",
         f"Versions: {', '.join(f'{k} {v}' for k, v in report['versions'].items() if v)}.",
         f"Measured {m['date']}.",
         "",

@@ -19,7 +19,8 @@ affine direction (mu = 0), set mu = (mu_aff / mu)^3 mean(s * lam) (Mehrotra's ce
 floored at 1e-7 in float32), solve again for the corrected direction, and take the
 fraction-to-boundary steps (s, lam > 0; separate primal and dual lengths). The Lagrangian
 curvature is kept where the Newton matrix stays positive definite (its Cholesky is
-finite) and dropped (a Gauss-Newton step, always positive definite) where not.
+finite) and dropped (a Gauss-Newton step, always positive definite) where not; a cold
+start takes Gauss-Newton steps for its first _GAUSS_NEWTON_ITERS iterations.
 
 Layout. The kernel works on component-first arrays with the batch ("lanes") trailing:
   y, lo, hi   (3, H, *L)        points' displacement, box on delta (action units)
@@ -55,6 +56,12 @@ from jaxsafe import barriers, geometry
 _TAU = 0.995
 _MU0 = 1.0
 _SLACK_FLOOR = 1.0
+# The first iterations take Gauss-Newton steps (no Lagrangian curvature): with the cold
+# start's multipliers the curvature's Newton steps overshoot (iterates 10-1000x the final
+# objective on the paper's instances) and settle in another local optimum more often than
+# SLSQP from delta = 0 (float32, 1,000 paper instances: 98.8 % within 1.01x of SLSQP's
+# objective with the curvature from the start, 99.2 % after 5 Gauss-Newton iterations).
+_GAUSS_NEWTON_ITERS = 5
 
 
 class _State(NamedTuple):
@@ -93,6 +100,7 @@ class _Chain(NamedTuple):
     d_safe: jax.Array  # (*L)
     tol: jax.Array  # (*L) the KKT tolerance
     feas_tol: jax.Array  # (*L) metres
+    warm: jax.Array | None  # (*L) bool: started from given multipliers
 
 
 def _steps(prob, predictor):
@@ -196,13 +204,21 @@ def _assemble_rows(ch, st, values, y):
     return (cbf, ch.hi - delta, delta - ch.lo)
 
 
-def _derivatives(ch, st, y, lanes):
-    """rows, the scaled gradients a (3, H+1, K, *L) and curvatures (3 x 3 lists)."""
+def _derivatives(ch, st, y, lanes, curvature=True):
+    """rows, the scaled gradients a (3, H+1, K, *L) and the curvatures' lower triangle (3 x 3
+    nested lists; None without `curvature`).
+
+    The results are materialised (an optimisation barrier): XLA's CPU backend otherwise
+    fuses the distance's square roots and divisions into each of the dozens of loops that
+    read a gradient or a curvature and recomputes them there (batch 1024, one core: 34.6
+    against 27.2 us per solve)."""
     values, grad, hess = _barrier_derivatives(ch, st, _positions(ch, y), lanes)
     scale = ch.c / ch.cbar  # (3, *L)
     a = jnp.stack([grad[i] * scale[i] for i in range(3)])
-    curv = [[hess[i][j] * (scale[i] * ch.c[j]) for j in range(3)] for i in range(3)]
-    return _assemble_rows(ch, st, values, y), a, curv
+    curv = None
+    if curvature:
+        curv = [[hess[i][j] * (scale[i] * ch.c[j]) for j in range(i + 1)] for i in range(3)]
+    return jax.lax.optimization_barrier((_assemble_rows(ch, st, values, y), a, curv))
 
 
 def _pad(st, v):
@@ -261,6 +277,8 @@ def _newton_blocks(ch, st, a, curv, sigma, lam):
     for i in range(3):
         diag[i][i] = diag[i][i] + sb[i] + _shift_up(sb[i])
         sub[i][i] = sub[i][i] - sb[i]
+    if curv is None:
+        return diag, sub, None
     w = _chain_adjoint(ch, _pad(st, lam[0]))
     curvature = [[_ksum(w * curv[i][j][1:]) for j in range(i + 1)] for i in range(3)]
     return diag, sub, curvature
@@ -335,10 +353,11 @@ def _block_solve(factors, rhs):
 
 
 def _factor(diag, sub, curvature, use_curvature, lanes, unrolled):
-    """Factors of the Newton matrix with the Lagrangian curvature, or without it (a
-    Gauss-Newton matrix, positive definite) in the lanes where that is not positive
-    definite."""
-    if not use_curvature:
+    """Factors of the Newton matrix with the Lagrangian curvature in the lanes where
+    `use_curvature` (*L) holds, or without it (a Gauss-Newton matrix, positive definite) in
+    the others and in the lanes where the curvature's matrix is not positive definite.
+    Without curvature blocks (None), the Gauss-Newton matrix's."""
+    if curvature is None:
         return _block_cholesky(diag, sub)
     with_curv = [
         [d - c for d, c in zip(dr, cr, strict=True)] for dr, cr in zip(diag, curvature, strict=True)
@@ -360,13 +379,17 @@ def _factor(diag, sub, curvature, use_curvature, lanes, unrolled):
         # The test factorisation is held out of derivatives and the kept one is recomputed
         # on the chosen matrix: selecting between two factorisations, one of them NaN, would
         # give NaN derivatives (the unselected branch's cotangent is 0 * NaN) under vmap.
-        trial, _ = _block_cholesky(jax.lax.stop_gradient(with_curv), jax.lax.stop_gradient(sub))
-        return _block_cholesky(chosen(finite(trial)), sub)
+        trial, _ = _block_cholesky(
+            jax.lax.stop_gradient(chosen(use_curvature)), jax.lax.stop_gradient(sub)
+        )
+        return _block_cholesky(chosen(use_curvature & finite(trial)), sub)
     # No derivatives through the iterations: keep the trial factors unless a lane failed
     # (then refactor, Gauss-Newton in the failed lanes only).
-    trial = _block_cholesky(with_curv, sub)
+    trial = _block_cholesky(chosen(use_curvature), sub)
     ok = finite(trial[0])
-    return jax.lax.cond(jnp.all(ok), lambda: trial, lambda: _block_cholesky(chosen(ok), sub))
+    return jax.lax.cond(
+        jnp.all(ok), lambda: trial, lambda: _block_cholesky(chosen(use_curvature & ok), sub)
+    )
 
 
 def _max_step(x, dx, lanes):
@@ -395,15 +418,23 @@ def _put_lanes(tree, idx, part):
 
 # Lane compaction: a batch runs until its slowest lane stops, and on the paper's problem the
 # median lane stops after 5-6 iterations but the slowest of 1024 after the whole budget of
-# 20 (p90 9, p99 15). After _STAGES' fractions of the budget, the lanes still running are
-# gathered into a smaller batch of that fraction of the lanes (unfinished lanes first),
-# iterated there and scattered back; lanes that did not fit, if any, finish in a last pass
-# over the whole batch. Every lane's iterates are its own, so the answers are those of the
-# plain loop. Only for batches of at least _COMPACT_MIN_LANES and budgets of at least
-# _COMPACT_MIN_ITERS: each stage compiles another copy of the iteration.
-_STAGES = ((0.3, 1 / 2), (0.5, 1 / 8))  # (budget fraction done, lanes kept after it)
-_COMPACT_MIN_LANES = 512
-_COMPACT_MIN_ITERS = 10
+# 20 (p90 9, p99 15). So the batch iterates only until at most a fraction _COMPACT_KEEP of
+# its lanes are still running; those are gathered into a batch of that size (running lanes
+# first), which does the same in turn, down to _COMPACT_MIN_LANES; the last batch runs to
+# the end, and each is scattered back into its parent. Every lane's iterates are its own,
+# so the answers are those of the plain loop; each stage compiles another copy of the
+# iteration. Only for batches of at least 4 * _COMPACT_MIN_LANES lanes.
+_COMPACT_KEEP = 0.5
+_COMPACT_MIN_LANES = 32
+
+
+def _compaction_sizes(num):
+    """The gathered batches' sizes for a batch of `num` lanes, largest first."""
+    sizes = []
+    while num * _COMPACT_KEEP >= _COMPACT_MIN_LANES and num >= 4 * _COMPACT_MIN_LANES:
+        num = round(num * _COMPACT_KEEP)
+        sizes.append(num)
+    return tuple(sizes)
 
 
 def _cold_multipliers(ch, st, g, a, y):
@@ -462,7 +493,7 @@ def _solve_lanes(
     lanes = omg.shape
     dtype = pbar.dtype
     cbar = (c[0] + c[1] + c[2]) / 3.0
-    ch = _Chain(pbar, c, cbar, omg, lo, hi, centers, radii, semi_axes, d_safe, tol, feas_tol)
+    ch = _Chain(pbar, c, cbar, omg, lo, hi, centers, radii, semi_axes, d_safe, tol, feas_tol, None)
     num_rows = st.hc * st.k + (6 * st.h if st.has_bound else 0)
     # The floor trades the inactive rows' multipliers (about mu / s, dropped at the end, so
     # they bound the stationarity error) against the active rows' lam / s (about lam^2 / mu,
@@ -499,14 +530,15 @@ def _solve_lanes(
             return (viol <= ch.feas_tol) & (res <= ch.tol)
 
         def step(state):
-            g, a, curv = _derivatives(ch, st, state.y, lanes)
+            g, a, curv = _derivatives(ch, st, state.y, lanes, st.curvature)
             ok = test(state.y, _active(state.lam[0], state.s[0]), g, a)
             # Slack reset: a row the step left more satisfied than its slack says gets it back.
             s0 = _tmap(jnp.maximum, state.s, g)
             lam = state.lam
             sigma = _tmap(jnp.divide, lam, s0)
             diag, sub, curvature = _newton_blocks(ch, st, a, curv, sigma, lam)
-            factors = _factor(diag, sub, curvature, st.curvature, lanes, st.unrolled)
+            use_curvature = ch.warm | (state.k >= _GAUSS_NEWTON_ITERS)
+            factors = _factor(diag, sub, curvature, use_curvature, lanes, st.unrolled)
             grad_f = _diff_t(_diff(state.y))
             r_p = _tmap(jnp.subtract, g, s0)
 
@@ -557,12 +589,9 @@ def _solve_lanes(
         return step, measures
 
     y0 = _cumsum(delta0)
-    g0, a0, _ = _derivatives(ch, st, y0, lanes)
-    lam_c = jnp.where(
-        _lane_reduce(jnp.all, lam0 == 0, lanes),
-        _cold_multipliers(ch, st, g0[0], a0, y0),
-        lam0 * cbar,
-    )
+    g0, a0, _ = _derivatives(ch, st, y0, lanes, curvature=False)
+    ch = ch._replace(warm=~_lane_reduce(jnp.all, lam0 == 0, lanes))
+    lam_c = jnp.where(ch.warm, lam0 * cbar, _cold_multipliers(ch, st, g0[0], a0, y0))
     # Rows given a multiplier (a warm start, or the cold start's closed form for the most
     # violated row) start near active: slack max(g, 1e-3 lam), so that a solution given as
     # `init` passes the test at once; the others start well inside, s lam = _MU0.
@@ -582,23 +611,21 @@ def _solve_lanes(
         jnp.zeros(lanes, jnp.int32),
     )
 
-    def run(chain, state, budget):
-        return iterate(make_step(chain)[0], state, opts._replace(max_iters=budget))
+    def staged(chain, state, sizes):
+        """Iterates until at most sizes[0] lanes run, then continues on those alone."""
+        step = make_step(chain)[0]
+        if not sizes:
+            return iterate(step, state, opts)
+        state = iterate(step, state, opts, max_live=sizes[0])
+        running = ~state.done & (state.k < opts.max_iters)
+        idx = jnp.argsort(~running, stable=True)[: sizes[0]]
+        part = staged(_take_lanes(chain, idx), _take_lanes(state, idx), sizes[1:])
+        return _put_lanes(state, idx, part)
 
     num = lanes[0] if len(lanes) == 1 else 0
-    if num >= _COMPACT_MIN_LANES and opts.max_iters >= _COMPACT_MIN_ITERS and not st.unrolled:
-        state = run(ch, state, round(_STAGES[0][0] * opts.max_iters))
-        for i, (_, keep) in enumerate(_STAGES):
-            end = _STAGES[i + 1][0] if i + 1 < len(_STAGES) else 1.0
-            # Unfinished lanes first (a stable sort of done); finished ones fill the rest.
-            idx = jnp.argsort(state.done.astype(jnp.int32), stable=True)[
-                : max(1, round(keep * num))
-            ]
-            part = run(_take_lanes(ch, idx), _take_lanes(state, idx), round(end * opts.max_iters))
-            state = _put_lanes(state, idx, part)
-    state = run(ch, state, opts.max_iters)
+    state = staged(ch, state, () if st.unrolled else _compaction_sizes(num))
     lam_c = _active(state.lam[0], state.s[0])
-    g, a, _ = _derivatives(ch, st, state.y, lanes)
+    g, a, _ = _derivatives(ch, st, state.y, lanes, curvature=False)
     viol, res = make_step(ch)[1](state.y, lam_c, g, a)
     return _diff(state.y), lam_c / cbar, state.iterations, viol, res
 

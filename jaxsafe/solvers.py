@@ -426,7 +426,7 @@ def _sqp(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg):
     return state.delta, state.lam[: lam0.shape[0]], state.iterations
 
 
-def _iterate(step, state, opts):
+def _iterate(step, state, opts, max_live=0):
     """Applies `step` until the KKT test passes or `opts.max_iters` steps.
 
     `step(state) -> (proposal, ok)`: ok is the test at `state`, proposal the next iterate.
@@ -442,8 +442,9 @@ def _iterate(step, state, opts):
 
     A state may also hold several problems itself (`jaxsafe._interior`'s lanes): `done`,
     `iterations`, `k` and `ok` then have the lanes' shape, trailing in every other leaf, and
-    the loop runs until every lane has stopped, freezing the others. A lane's `k` counts
-    its own steps, so a loop may be resumed with a larger budget (or on a subset of lanes).
+    the loop runs until every lane has stopped, freezing the others, or (forward and
+    implicit modes) until at most `max_live` lanes are still running. A lane's `k` counts
+    its own steps, so a loop may be resumed (or continued on a subset of the lanes).
     """
 
     def live(s):
@@ -468,7 +469,9 @@ def _iterate(step, state, opts):
 
         state, _ = jax.lax.scan(frozen, state, None, length=opts.max_iters)
         return state
-    return jax.lax.while_loop(lambda s: jnp.any(live(s)), advance, state)
+    if max_live == 0:
+        return jax.lax.while_loop(lambda s: jnp.any(live(s)), advance, state)
+    return jax.lax.while_loop(lambda s: jnp.sum(live(s)) > max_live, advance, state)
 
 
 def _damped(w, iters=24, floor=0.2):
