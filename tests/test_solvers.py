@@ -311,8 +311,9 @@ def test_compiles_once():
 
 def test_interior_batch_equals_single_calls(x64):
     # Under vmap the interior point solves the whole batch in one kernel call, lanes
-    # trailing, and from 512 lanes on gathers the lanes still running into smaller batches
-    # after 6 and 10 of its 20 iterations (jaxsafe._interior's compaction). Each lane's
+    # trailing, and from 128 lanes on, whenever at most half of a batch's lanes still run,
+    # gathers those into a batch of half the size (600 -> 300 -> 150 -> 75 -> 38 lanes;
+    # jaxsafe._interior's compaction) and scatters the answers back. Each lane's
     # iterates are its own, so a batch must give every instance the answer of its own
     # single call. The lanes' arithmetic is the same elementwise arithmetic, but XLA may
     # contract or order it differently when vectorised; a lane then stops on the other
@@ -332,7 +333,7 @@ def test_interior_batch_equals_single_calls(x64):
     batched = jax.jit(jax.vmap(one))(*args)
     single = jax.jit(one)
     iterations = np.asarray(batched.iterations)
-    assert (iterations > 10).sum() >= 10  # the compacted stages had lanes to run
+    assert (iterations > 10).sum() >= 10  # the smallest stages had lanes to run
     for i in range(len(instances)):
         out = single(*(x[i] for x in args))
         np.testing.assert_allclose(batched.delta[i], out.delta, atol=1e-6, rtol=0)
