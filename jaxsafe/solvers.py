@@ -35,12 +35,12 @@ Methods (one interface, fixed static iteration budgets, so they live inside jit/
             `SingleIntegrator` predictor only: in the points' displacements the problem is
             banded, so each Newton step is a block-tridiagonal (3x3 blocks) Cholesky, O(H K)
             instead of the O(m n^2) of a dense step (`jaxsafe._interior`). Under vmap the
-            batch runs as one kernel call with the batch as the minor axis, and from 512
+            batch runs as one kernel call with the batch as the minor axis, and from 128
             chunks on the chunks still iterating are gathered into smaller batches (lane
-            compaction): the throughput choice on the CPU, about 56x SLSQP at batch 1024
-            (benchmarks/solver_vs_slsqp.py). Its Newton path
+            compaction): the throughput choice on the CPU, about 80x SLSQP at batch 1024 on
+            one core and 78-111x on two (benchmarks/solver_vs_slsqp.py). Its Newton path
             can cross to the far side of an obstacle, a farther local optimum, more often
-            than SQP's (1.2 % against 0.2 % of the paper-setting instances).
+            than SQP's (0.8 % against 0.3 % of the paper-setting instances).
 
 Status codes (`Status`, one per chunk; diffrax-RESULTS style, the worst that applies):
   SUCCESS          converged: feasible to `feas_tol` and the KKT residual below `tol`.
