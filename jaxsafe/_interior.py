@@ -100,7 +100,7 @@ class _Chain(NamedTuple):
     d_safe: jax.Array  # (*L)
     tol: jax.Array  # (*L) the KKT tolerance
     feas_tol: jax.Array  # (*L) metres
-    warm: jax.Array | None  # (*L) bool: started from given multipliers
+    warm: jax.Array  # (*L) bool: started from given multipliers
 
 
 def _steps(prob, predictor):
@@ -493,7 +493,8 @@ def _solve_lanes(
     lanes = omg.shape
     dtype = pbar.dtype
     cbar = (c[0] + c[1] + c[2]) / 3.0
-    ch = _Chain(pbar, c, cbar, omg, lo, hi, centers, radii, semi_axes, d_safe, tol, feas_tol, None)
+    warm = ~_lane_reduce(jnp.all, lam0 == 0, lanes)
+    ch = _Chain(pbar, c, cbar, omg, lo, hi, centers, radii, semi_axes, d_safe, tol, feas_tol, warm)
     num_rows = st.hc * st.k + (6 * st.h if st.has_bound else 0)
     # The floor trades the inactive rows' multipliers (about mu / s, dropped at the end, so
     # they bound the stationarity error) against the active rows' lam / s (about lam^2 / mu,
@@ -590,7 +591,6 @@ def _solve_lanes(
 
     y0 = _cumsum(delta0)
     g0, a0, _ = _derivatives(ch, st, y0, lanes, curvature=False)
-    ch = ch._replace(warm=~_lane_reduce(jnp.all, lam0 == 0, lanes))
     lam_c = jnp.where(ch.warm, lam0 * cbar, _cold_multipliers(ch, st, g0[0], a0, y0))
     # Rows given a multiplier (a warm start, or the cold start's closed form for the most
     # violated row) start near active: slack max(g, 1e-3 lam), so that a solution given as

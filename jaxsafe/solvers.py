@@ -469,8 +469,6 @@ def _iterate(step, state, opts, max_live=0):
 
         state, _ = jax.lax.scan(frozen, state, None, length=opts.max_iters)
         return state
-    if max_live == 0:
-        return jax.lax.while_loop(lambda s: jnp.any(live(s)), advance, state)
     return jax.lax.while_loop(lambda s: jnp.sum(live(s)) > max_live, advance, state)
 
 
