@@ -429,12 +429,46 @@ _COMPACT_MIN_LANES = 32
 
 
 def _compaction_sizes(num):
-    """The gathered batches' sizes for a batch of `num` lanes, largest first."""
+    """The gathered batches' sizes for a batch of `num` lanes, largest first (each a
+    `_lane_count`)."""
     sizes = []
-    while num * _COMPACT_KEEP >= _COMPACT_MIN_LANES and num >= 4 * _COMPACT_MIN_LANES:
-        num = round(num * _COMPACT_KEEP)
+    if num < 4 * _COMPACT_MIN_LANES:
+        return ()
+    while num * _COMPACT_KEEP >= _COMPACT_MIN_LANES:
+        num = _lane_count(round(num * _COMPACT_KEEP))
         sizes.append(num)
     return tuple(sizes)
+
+
+# Lane counts on the CPU. XLA's CPU backend ran the kernel about 2x slower with a power of
+# two lanes (one core, paper instances: batch 1024 23,800/s, padded to 1,040 lanes 45,500/s;
+# batch 8192 21,300/s, as four tiles of 2,064 lanes 43,400/s; the lane counts 1,032-1,088
+# all gave 44,000-46,600/s). With 2^k lanes every row of every array starts at the same
+# offset modulo 4 KiB, and the loops that read a dozen or more such rows at once (the Newton
+# blocks, the distance's derivatives) keep evicting their own cache lines; with an odd
+# multiple of 16 lanes the rows stay 64-byte aligned for the vector units but spread over
+# the cache sets. Large batches also run in tiles of at most _TILE_LANES lanes, one after
+# another, whose arrays stay in the caches (one 8192-lane kernel: 33,800/s padded to 8,208
+# lanes). On GPUs neither helps: the whole batch is one kernel of the lanes given.
+_LANE_ALIGN = 16
+_TILE_LANES = 2048
+
+
+def _lane_count(num):
+    """The smallest odd multiple of _LANE_ALIGN lanes that holds `num` lanes (`num` itself
+    up to _LANE_ALIGN)."""
+    if num <= _LANE_ALIGN:
+        return num
+    blocks = -(-num // _LANE_ALIGN)
+    return _LANE_ALIGN * (blocks + 1 - blocks % 2)
+
+
+def _tiling(num):
+    """(tiles, lanes per tile) for a batch of `num` chunks on this backend."""
+    if jax.default_backend() != "cpu":
+        return 1, num
+    tiles = -(-num // _TILE_LANES)
+    return tiles, _lane_count(-(-num // tiles))
 
 
 def _cold_multipliers(ch, st, g, a, y):
@@ -632,17 +666,35 @@ def _solve_lanes(
 
 def _lanes_last(fn):
     """`fn` on kernel-layout arrays, with a batching rule that moves vmap's batch axis to
-    the trailing lane axis (and back): one kernel call on the whole batch."""
+    the trailing lane axis (and back): one kernel call on the whole batch, or on the CPU
+    one per tile (`_tiling`), the last tile padded with copies of the batch's first chunk
+    (which take that chunk's iterations, so they hold no lane up)."""
     batched_fn = jax.custom_batching.custom_vmap(fn)
 
     @batched_fn.def_vmap
     def rule(axis_size, in_batched, *args):
-        moved = [
-            jnp.moveaxis(x, 0, -1) if b else jnp.broadcast_to(x[..., None], x.shape + (axis_size,))
-            for x, b in zip(args, in_batched, strict=True)
-        ]
-        out = fn(*moved)
-        return tuple(jnp.moveaxis(o, -1, 0) for o in out), tuple(True for _ in out)
+        tiles, lanes = _tiling(axis_size)
+        pad = tiles * lanes - axis_size
+
+        def tiled(x, batched):
+            """(..., tiles, lanes) from x (B, ...) or an unbatched x (...)."""
+            if not batched:
+                return jnp.broadcast_to(x[..., None, None], x.shape + (tiles, lanes))
+            x = jnp.moveaxis(x, 0, -1)
+            if pad:
+                x = jnp.concatenate([x, jnp.repeat(x[..., :1], pad, axis=-1)], axis=-1)
+            return x.reshape(x.shape[:-1] + (tiles, lanes))
+
+        parts = [tiled(x, b) for x, b in zip(args, in_batched, strict=True)]
+        if tiles == 1:
+            out = fn(*[x[..., 0, :] for x in parts])
+        else:
+            # Tiles one after another (a scan): the batch's tile axis leads each carried
+            # array, so every tile's kernel reads contiguous rows.
+            out = jax.lax.map(lambda xs: fn(*xs), [jnp.moveaxis(x, -2, 0) for x in parts])
+            out = [jnp.moveaxis(o, 0, -2) for o in out]
+        out = [o.reshape(o.shape[:-2] + (tiles * lanes,)) if tiles > 1 else o for o in out]
+        return tuple(jnp.moveaxis(o[..., :axis_size], -1, 0) for o in out), tuple(True for _ in out)
 
     return batched_fn
 

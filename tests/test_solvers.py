@@ -309,16 +309,21 @@ def test_compiles_once():
     chex.clear_trace_counter()
 
 
-def test_interior_batch_equals_single_calls(x64):
+def test_interior_batch_equals_single_calls(x64, monkeypatch):
     # Under vmap the interior point solves the whole batch in one kernel call, lanes
-    # trailing, and from 128 lanes on, whenever at most half of a batch's lanes still run,
-    # gathers those into a batch of half the size (600 -> 300 -> 150 -> 75 -> 38 lanes;
-    # jaxsafe._interior's compaction) and scatters the answers back. Each lane's
-    # iterates are its own, so a batch must give every instance the answer of its own
-    # single call. The lanes' arithmetic is the same elementwise arithmetic, but XLA may
-    # contract or order it differently when vectorised; a lane then stops on the other
-    # side of the KKT tolerance (1e-7 in float64) and its delta moves by about that, so
-    # 1e-6 action units, far below what mixing up lanes would give (deltas of O(0.1-1)).
+    # trailing, on the CPU padded to an odd multiple of 16 lanes with copies of the first
+    # chunk, and from 128 lanes on, whenever at most half of a batch's lanes still run,
+    # gathers those into a batch of about half the size (600 -> 624 lanes, then 320 -> 160
+    # -> 80 -> 48; jaxsafe._interior's compaction) and scatters the answers back. Batches
+    # above _TILE_LANES run in tiles, one kernel call each: here 256, so 3 tiles of 208
+    # lanes (8 of them padding) compacted to 112 and 48. Each lane's iterates are its own,
+    # so a batch must give every instance the answer of its own single call. The lanes'
+    # arithmetic is the same elementwise arithmetic, but XLA may contract or order it
+    # differently when vectorised; a lane then stops on the other side of the KKT tolerance
+    # (1e-7 in float64) and its delta moves by about that, so 1e-6 action units, far below
+    # what mixing up lanes would give (deltas of O(0.1-1)).
+    from jaxsafe import _interior
+
     instances = ref.make_instances(600, "paper", 11)
     stack = ref._stack(instances, jnp.float64)  # every instance padded to K = 4
     config = jaxsafe.SafetyConfig(
@@ -330,15 +335,20 @@ def test_interior_batch_equals_single_calls(x64):
         return jaxsafe.correct(a, p, jaxsafe.Spheres(c, r), config, predictor, method="interior")
 
     args = (stack["actions"], stack["p0"], stack["centers"], stack["radii"])
-    batched = jax.jit(jax.vmap(one))(*args)
+    assert _interior._tiling(600) == (1, 624)
+    whole = jax.jit(jax.vmap(one))(*args)
+    monkeypatch.setattr(_interior, "_TILE_LANES", 256)
+    assert _interior._tiling(600) == (3, 208)
+    tiled = jax.jit(jax.vmap(one))(*args)  # traced with the patched tile size
     single = jax.jit(one)
-    iterations = np.asarray(batched.iterations)
-    assert (iterations > 10).sum() >= 10  # the smallest stages had lanes to run
+    for batched in (whole, tiled):
+        assert (np.asarray(batched.iterations) > 10).sum() >= 10  # the last stages ran
     for i in range(len(instances)):
         out = single(*(x[i] for x in args))
-        np.testing.assert_allclose(batched.delta[i], out.delta, atol=1e-6, rtol=0)
-        np.testing.assert_allclose(batched.max_violation[i], out.max_violation, atol=1e-9)
-        assert abs(int(batched.iterations[i]) - int(out.iterations)) <= 1
+        for batched in (whole, tiled):
+            np.testing.assert_allclose(batched.delta[i], out.delta, atol=1e-6, rtol=0)
+            np.testing.assert_allclose(batched.max_violation[i], out.max_violation, atol=1e-9)
+            assert abs(int(batched.iterations[i]) - int(out.iterations)) <= 1
 
 
 def _batch(instances, dtype):
