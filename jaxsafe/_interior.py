@@ -208,10 +208,14 @@ def _derivatives(ch, st, y, lanes, curvature=True):
     """rows, the scaled gradients a (3, H+1, K, *L) and the curvatures' lower triangle (3 x 3
     nested lists; None without `curvature`).
 
-    The results are materialised (an optimisation barrier): XLA's CPU backend otherwise
-    fuses the distance's square roots and divisions into each of the dozens of loops that
-    read a gradient or a curvature and recomputes them there (batch 1024, one core: 34.6
-    against 27.2 us per solve)."""
+    The results pass an optimisation barrier: without it XLA's CPU backend fuses the
+    distance's square roots and divisions into each of the dozens of loops that read a
+    gradient or a curvature and recomputes them there (batch 1024, one core: 34.6 against
+    27.2 us per solve; again with padded lanes, 35,000-35,800 against 41,600-46,000/s). The
+    compiled program keeps no barrier and still recomputes the point-to-centre vectors in
+    the loops of the six curvature blocks, but those are cheap; carrying the derivatives in
+    the loop state instead (so that they are materialised) was slower (22,000 against
+    24,000/s before the lane padding)."""
     values, grad, hess = _barrier_derivatives(ch, st, _positions(ch, y), lanes)
     scale = ch.c / ch.cbar  # (3, *L)
     a = jnp.stack([grad[i] * scale[i] for i in range(3)])
