@@ -340,15 +340,14 @@ def test_interior_batch_equals_single_calls(x64, monkeypatch):
     monkeypatch.setattr(_interior, "_TILE_LANES", 256)
     assert _interior._tiling(600) == (3, 208)
     tiled = jax.jit(jax.vmap(one))(*args)  # traced with the patched tile size
-    single = jax.jit(one)
+    # The single calls one after another in one program (lax.map: no vmap, so no batching
+    # rule; each instance runs the unbatched solver).
+    single = jax.jit(lambda *a: jax.lax.map(lambda xs: one(*xs), a))(*args)
     for batched in (whole, tiled):
         assert (np.asarray(batched.iterations) > 10).sum() >= 10  # the last stages ran
-    for i in range(len(instances)):
-        out = single(*(x[i] for x in args))
-        for batched in (whole, tiled):
-            np.testing.assert_allclose(batched.delta[i], out.delta, atol=1e-6, rtol=0)
-            np.testing.assert_allclose(batched.max_violation[i], out.max_violation, atol=1e-9)
-            assert abs(int(batched.iterations[i]) - int(out.iterations)) <= 1
+        np.testing.assert_allclose(batched.delta, single.delta, atol=1e-6, rtol=0)
+        np.testing.assert_allclose(batched.max_violation, single.max_violation, atol=1e-9)
+        assert np.abs(np.asarray(batched.iterations) - np.asarray(single.iterations)).max() <= 1
 
 
 def _batch(instances, dtype):
