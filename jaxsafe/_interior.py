@@ -696,8 +696,7 @@ def _lanes_last(fn):
             # Tiles one after another (a scan): the batch's tile axis leads each carried
             # array, so every tile's kernel reads contiguous rows.
             out = jax.lax.map(lambda xs: fn(*xs), [jnp.moveaxis(x, -2, 0) for x in parts])
-            out = [jnp.moveaxis(o, 0, -2) for o in out]
-        out = [o.reshape(o.shape[:-2] + (tiles * lanes,)) if tiles > 1 else o for o in out]
+            out = [jnp.moveaxis(o, 0, -2).reshape(o.shape[1:-1] + (tiles * lanes,)) for o in out]
         return tuple(jnp.moveaxis(o[..., :axis_size], -1, 0) for o in out), tuple(True for _ in out)
 
     return batched_fn
