@@ -1,36 +1,92 @@
-"""Shared helpers for benchmark scripts: machine/version records and result files."""
+"""Shared helpers for benchmark scripts: one `write_results` that stamps every result file.
+
+Every result file says where it came from: the commit (and whether the work tree had
+uncommitted changes to tracked files), the command, the machine (CPU model, cores, GPU),
+the package versions, the XLA flags and the date. `write_results` puts that record into
+the JSON under "provenance" and into the first lines of the markdown table, so a table
+copied anywhere keeps it.
+"""
 
 from __future__ import annotations
 
 import json
 import os
 import platform
+import shlex
+import subprocess
+import sys
 import time
 from importlib import metadata
 from pathlib import Path
 
 RESULTS = Path(__file__).resolve().parent / "results"
+_REPO = Path(__file__).resolve().parent.parent
 
-_PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "optax", "jaxopt", "chex", "numpy", "scipy")
+_PACKAGES = (
+    "jaxsafe",
+    "jax",
+    "jaxlib",
+    "mujoco",
+    "mujoco-mjx",
+    "numpy",
+    "scipy",
+    "optax",
+    "jaxopt",
+    "chex",
+)
+
+
+def _git(*args: str) -> str | None:
+    try:
+        out = subprocess.run(
+            ["git", "-C", str(_REPO), *args], capture_output=True, text=True, timeout=10
+        )
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    return out.stdout.strip() if out.returncode == 0 else None
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def commit_info() -> dict:
+    """The commit the results were measured at; `dirty`: tracked files had changes."""
+    commit = _git("rev-parse", "HEAD")
+    status = _git("status", "--porcelain", "--untracked-files=no")
+    return {
+        "commit": commit,
+        "dirty": None if status is None else bool(status),
+        "changed_files": None if not status else [ln[3:] for ln in status.splitlines()],
+    }
 
 
 def machine_info() -> dict:
-    """The machine and package versions a result was measured on."""
+    """The machine, the JAX backend and the package versions a result was measured on."""
     import jax
 
-    versions = {}
+    versions = {"python": platform.python_version()}
     for name in _PACKAGES:
         try:
             versions[name] = metadata.version(name)
         except metadata.PackageNotFoundError:
             versions[name] = None
     devices = jax.devices()
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        usable = os.cpu_count()
     return {
-        "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
+        "cpu_model": _cpu_model(),
         "cpu_count": os.cpu_count(),
-        "python": platform.python_version(),
+        "cpus_usable": usable,
+        "platform": platform.platform(),
         "jax_backend": jax.default_backend(),
         "devices": [d.device_kind for d in devices],
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
@@ -38,17 +94,61 @@ def machine_info() -> dict:
     }
 
 
-def write_results(name: str, payload: dict, table_md: str, out_dir: Path | None = None) -> Path:
-    """Writes `<name>.json` (payload plus machine info) and `<name>.md` (the table)."""
+def provenance(note: str = "") -> dict:
+    """Commit, command, machine, versions and date (UTC) of a measurement made now."""
+    return {
+        **commit_info(),
+        "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
+        "command": shlex.join([Path(sys.executable).name, *sys.argv]),
+        "machine": machine_info(),
+        "note": note,
+    }
+
+
+def provenance_header(p: dict) -> str:
+    """Two markdown lines that say where a table came from."""
+    m = p["machine"]
+    v = m["versions"]
+    commit = (p["commit"] or "unknown")[:12]
+    if p["dirty"]:
+        commit += f" + uncommitted changes ({', '.join(p['changed_files'])})"
+    devices = ", ".join(sorted(set(m["devices"])))
+    cores = f"{m['cpu_count']} cores"
+    if m["cpus_usable"] != m["cpu_count"]:
+        cores += f", {m['cpus_usable']} usable"
+    flags = f"; XLA_FLAGS `{m['xla_flags']}`" if m["xla_flags"] else ""
+    pkgs = ", ".join(f"{k} {val}" for k, val in v.items() if val and k != "python")
+    lines = [
+        f"Measured {p['date']} at commit {commit}: `{p['command']}`.",
+        f"Machine: {m['cpu_model']} ({cores}); backend {m['jax_backend']} ({devices}){flags}. "
+        f"Python {v['python']}, {pkgs}.",
+    ]
+    if p.get("note"):
+        lines.append(f"Note: {p['note']}")
+    return "\n".join(lines)
+
+
+def recorded_provenance(result: dict) -> dict:
+    """The provenance of a loaded result file (files written before stamping: its machine)."""
+    return result.get("provenance") or {"machine": result.get("machine")}
+
+
+def write_results(
+    name: str, payload: dict, table_md: str, out_dir: Path | None = None, note: str = ""
+) -> Path:
+    """Writes `<name>.json` (provenance + payload) and `<name>.md` (provenance + table).
+
+    `note`: anything about the run the record cannot see (what else ran on the machine,
+    CPU pinning); kept in both files. Returns the JSON's path."""
     out = Path(out_dir) if out_dir else RESULTS
     out.mkdir(parents=True, exist_ok=True)
-    payload = {"machine": machine_info(), **payload}
-    (out / f"{name}.json").write_text(json.dumps(payload, indent=2, default=float) + "\n")
-    m = payload["machine"]
-    devices = ", ".join(sorted(set(m["devices"])))
-    footer = (
-        f"\n\nMeasured {m['date']} on {m['processor']} ({m['cpu_count']} cores), "
-        f"jax {m['versions']['jax']} ({m['jax_backend']}: {devices}).\n"
-    )
-    (out / f"{name}.md").write_text(table_md.rstrip() + footer)
+    prov = provenance(note)
+    full = {"provenance": prov, **payload}
+    (out / f"{name}.json").write_text(json.dumps(full, indent=2, default=float) + "\n")
+    head, body = "", table_md.strip()
+    if body.startswith("# "):  # a title stays the first line
+        head, _, body = body.partition("\n")
+        head += "\n\n"
+    md = head + provenance_header(prov) + "\n\n" + body.strip() + "\n"
+    (out / f"{name}.md").write_text(md)
     return out / f"{name}.json"

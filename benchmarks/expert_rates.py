@@ -29,7 +29,7 @@ import jaxsafe.scenes as scenes  # sets XLA's CPU fast-math flags before JAX sta
 from jaxsafe.scenes import experts, pool
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import write_results  # noqa: E402
+from _common import recorded_provenance, write_results  # noqa: E402
 
 
 def run(envs, episodes: int, aware: bool, obstacle_free: bool, slots: int = 2) -> dict:
@@ -126,7 +126,9 @@ def _merge(args, names) -> None:
     results, timings, episodes, sources = {}, {}, set(), []
     for path in args.merge:
         run = json.loads(Path(path).read_text())
-        sources.append({"file": str(path), "runs": list(run["seconds"]), **run["machine"]})
+        sources.append(
+            {"file": str(path), "runs": list(run["seconds"]), **recorded_provenance(run)}
+        )
         episodes.add(run["episodes_per_scenario"])
         timings.update(run["seconds"])
         for key, entry in run["results"].items():

@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 
 import jax
-from _common import RESULTS, write_results  # noqa: I001  (benchmarks/ is the script's directory)
+from _common import RESULTS, recorded_provenance, write_results  # noqa: I001  (benchmarks/ is the script's directory)
 
 import jaxsafe.scenes  # noqa: F401  (sets XLA's CPU fast-math flags before JAX starts)
 from jaxsafe.policies import trained
@@ -160,7 +160,7 @@ def merge(folder: Path) -> None:
         "| --- | --- |",
         *(f"| {t} | {100 * s:.0f} % |" for t, s in best["eval"][k_best]["per_task"].items()),
     ]
-    payload = {"runs": runs, "machine_of_runs": runs[0]["machine"]}
+    payload = {"runs": runs, "provenance_of_runs": [recorded_provenance(r) for r in runs]}
     write_results("policy_recipes", payload, "\n".join(lines), RESULTS)
     print("\n".join(lines))
 

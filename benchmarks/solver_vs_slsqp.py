@@ -1,4 +1,4 @@
-"""jaxsafe.correct against scipy SLSQP on the paper's problem (eq. 11), and its throughput.
+"""jaxsafe.correct against scipy SLSQP on the paper's problem (eq. 10), and its throughput.
 
 Instances: H = 10 actions of dimension 7, K = 1-4 sphere obstacles, the single-integrator
 predictor, chunks heading into the first obstacle (the others scattered along the path),
@@ -35,7 +35,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import machine_info  # noqa: E402
+from _common import write_results  # noqa: E402
 
 SETTINGS = {
     "paper": dict(gamma=0.9, d_safe=0.01, speed=(0.5, 1.5), clearance=(0.005, 0.06)),
@@ -299,8 +299,7 @@ def main(argv=None):
     backend = jax.default_backend()
     here = os.path.dirname(os.path.abspath(__file__))
     stem = args.out or os.path.join(here, "results", f"solver_vs_slsqp_{backend}")
-    machine = {**machine_info(), "note": args.note}
-    report = dict(machine=machine, versions=machine["versions"], args=vars(args), settings={})
+    report = dict(args=vars(args), settings={})
 
     for setting in args.settings:
         cfg = SETTINGS[setting]
@@ -388,24 +387,18 @@ def main(argv=None):
                 )
         report["settings"][setting] = entry
 
-    os.makedirs(os.path.dirname(stem) or ".", exist_ok=True)
-    with open(stem + ".json", "w") as f:
-        json.dump(report, f, indent=2)
-    with open(stem + ".md", "w") as f:
-        f.write(_markdown(report, args.batch_sizes))
-    print(open(stem + ".md").read())
+    path = write_results(
+        os.path.basename(stem),
+        report,
+        _markdown(report, args.batch_sizes),
+        os.path.dirname(stem) or ".",
+        note=args.note,
+    )
+    print(path.with_suffix(".md").read_text())
 
 
 def _markdown(report, batch_sizes):
-    m = report["machine"]
-    lines = [
-        f"Machine: {m['platform']}, {m['cpu_count']} CPUs, backend {m['jax_backend']} "
-        f"({len(m['devices'])} x {', '.join(sorted(set(m['devices'])))}"
-        f"{'; XLA_FLAGS ' + m['xla_flags'] if m.get('xla_flags') else ''}). {m['note']}",
-        f"Versions: {', '.join(f'{k} {v}' for k, v in report['versions'].items() if v)}.",
-        f"Measured {m['date']}.",
-        "",
-    ]
+    lines = []
     cols = " | ".join(f"batch {b} /s (x SLSQP)" for b in batch_sizes)
     lines.append(
         f"| setting | solver | feasible | obj <= 1.01 SLSQP | obj <= 1.02 best | median ratio "

@@ -1,0 +1,31 @@
+"""benchmarks/_common.write_results: every result file carries its provenance."""
+
+import json
+import re
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
+import _common  # noqa: E402
+
+
+def test_write_results_stamps_commit_machine_versions_and_date(tmp_path):
+    path = _common.write_results(
+        "probe", {"rows": [1.5]}, "# Title\n\n| a |\n| --- |\n| 1 |", tmp_path, note="idle"
+    )
+    record = json.loads(path.read_text())
+    prov = record["provenance"]
+    assert record["rows"] == [1.5]
+    assert re.fullmatch(r"[0-9a-f]{40}", prov["commit"])
+    assert isinstance(prov["dirty"], bool)
+    assert re.fullmatch(r"\d{4}-\d\d-\d\d \d\d:\d\d:\d\d UTC", prov["date"])
+    machine = prov["machine"]
+    assert machine["cpu_model"] and machine["cpu_count"] >= 1 and machine["devices"]
+    for name in ("python", "jax", "jaxlib", "mujoco", "mujoco-mjx", "numpy", "jaxsafe"):
+        assert machine["versions"][name], name
+    md = path.with_suffix(".md").read_text().splitlines()
+    assert md[0] == "# Title"  # the title stays first, the stamp follows it
+    assert md[2].startswith(f"Measured {prov['date']} at commit {prov['commit'][:12]}")
+    assert f"jax {machine['versions']['jax']}" in md[3]
+    assert md[4] == "Note: idle"
+    assert md[-1] == "| 1 |"
