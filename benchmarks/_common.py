@@ -43,7 +43,7 @@ def _git(*args: str) -> str | None:
         )
     except (OSError, subprocess.TimeoutExpired):
         return None
-    return out.stdout.strip() if out.returncode == 0 else None
+    return out.stdout.rstrip("\n") if out.returncode == 0 else None
 
 
 def _cpu_model() -> str:
@@ -111,7 +111,9 @@ def provenance_header(p: dict) -> str:
     v = m["versions"]
     commit = (p["commit"] or "unknown")[:12]
     if p["dirty"]:
-        commit += f" + uncommitted changes ({', '.join(p['changed_files'])})"
+        files = p["changed_files"]
+        more = f" and {len(files) - 8} more" if len(files) > 8 else ""
+        commit += f" + uncommitted changes ({', '.join(files[:8])}{more})"
     devices = ", ".join(sorted(set(m["devices"])))
     cores = f"{m['cpu_count']} cores"
     if m["cpus_usable"] != m["cpu_count"]:

@@ -29,3 +29,10 @@ def test_write_results_stamps_commit_machine_versions_and_date(tmp_path):
     assert f"jax {machine['versions']['jax']}" in md[3]
     assert md[4] == "Note: idle"
     assert md[-1] == "| 1 |"
+
+
+def test_changed_files_keep_their_names():
+    known = set(_common._git("ls-files").splitlines())
+    known |= set(_common._git("ls-tree", "-r", "--name-only", "HEAD").splitlines())
+    for name in _common.commit_info()["changed_files"] or []:
+        assert name.split(" -> ")[-1] in known, name
