@@ -25,8 +25,12 @@ import jax
 import jax.numpy as jnp
 import mujoco
 
-import jaxsafe.scenes as scenes  # sets XLA's CPU fast-math flags before JAX starts
-from jaxsafe.scenes import experts, pool
+import jaxsafe
+
+jaxsafe.configure_cpu()  # XLA's CPU flags, before JAX starts (docs/cpu.md)
+
+import jaxsafe.scenes as scenes  # noqa: E402
+from jaxsafe.scenes import experts, pool  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import recorded_provenance, write_results  # noqa: E402

@@ -23,7 +23,11 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-import jaxsafe.scenes as scenes  # sets XLA's CPU fast-math flags before JAX starts
+import jaxsafe
+
+jaxsafe.configure_cpu()  # XLA's CPU flags, before JAX starts (docs/cpu.md)
+
+import jaxsafe.scenes as scenes  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import write_results  # noqa: E402

@@ -19,8 +19,11 @@ import jax
 import numpy as np
 from _common import write_results  # noqa: I001  (benchmarks/ is the script's directory)
 
-import jaxsafe.scenes  # noqa: F401  (sets XLA's CPU fast-math flags before JAX starts)
-from jaxsafe.policies import trained
+import jaxsafe
+
+jaxsafe.configure_cpu()  # XLA's CPU flags, before JAX starts (docs/cpu.md)
+
+from jaxsafe.policies import trained  # noqa: E402
 
 TARGET = 0.8  # the bar: mean obstacle-free success over the 16 tasks
 

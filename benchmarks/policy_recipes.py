@@ -26,8 +26,11 @@ from pathlib import Path
 import jax
 from _common import RESULTS, recorded_provenance, write_results  # noqa: I001  (benchmarks/ is the script's directory)
 
-import jaxsafe.scenes  # noqa: F401  (sets XLA's CPU fast-math flags before JAX starts)
-from jaxsafe.policies import trained
+import jaxsafe
+
+jaxsafe.configure_cpu()  # XLA's CPU flags, before JAX starts (docs/cpu.md)
+
+from jaxsafe.policies import trained  # noqa: E402
 
 # Session 3's recipe, spelled out (TrainConfig's defaults have moved on since).
 _V3 = {

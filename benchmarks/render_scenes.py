@@ -19,7 +19,11 @@ import matplotlib.image
 import mujoco
 import numpy as np
 
-import jaxsafe.scenes as scenes
+import jaxsafe
+
+jaxsafe.configure_cpu()  # XLA's CPU flags, before JAX starts (docs/cpu.md)
+
+import jaxsafe.scenes as scenes  # noqa: E402
 
 DEFAULT = ("spatial_1_level_II", "object_4_level_II", "goal_1_level_II", "long_2_level_II")
 

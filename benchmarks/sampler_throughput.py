@@ -31,6 +31,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import RESULTS, write_results  # noqa: E402
 
 import jaxsafe  # noqa: E402
+
+jaxsafe.configure_cpu()  # XLA's CPU flags, before JAX starts (docs/cpu.md)
+
 from jaxsafe import policies  # noqa: E402
 
 H, D, N, OBS_DIM = 10, 7, 10, 16

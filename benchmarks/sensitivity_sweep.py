@@ -25,9 +25,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import RESULTS, write_results  # noqa: E402
 
-from jaxsafe import _xla_flags  # noqa: E402
+import jaxsafe  # noqa: E402
 
-_xla_flags.enable_cpu_fast_math()
+jaxsafe.configure_cpu()  # XLA's CPU flags, before JAX starts (docs/cpu.md)
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402

@@ -3,6 +3,7 @@
 The public API; see README.md for a tour and DESIGN notes in the module docstrings.
 """
 
+from jaxsafe._xla_flags import configure_cpu
 from jaxsafe.barriers import (
     ArmTrajectory,
     SafetyConfig,
@@ -24,6 +25,7 @@ from jaxsafe.solvers import Correction, Status, correct
 __version__ = "0.1.0"
 
 __all__ = [
+    "configure_cpu",
     "SafetyConfig",
     "Spheres",
     "SingleIntegrator",

@@ -1,19 +1,24 @@
-"""XLA's CPU fast-math flags for MJX work, set before JAX starts its backend.
+"""XLA's CPU flags for jaxsafe's workloads, set only when asked (`jaxsafe.configure_cpu`).
 
-XLA's CPU defaults make MJX very slow for a hinge-joint arm (measured here: MJX kinematics
-on 32 worlds 643 ms per call with the defaults, 2.9 ms with these flags; joint positions
-after 40 steps differed by at most 6e-8 from the defaults). NaN and inf stay honoured, so
-non-finite values are still detected and propagated.
+Importing jaxsafe never changes the process: no module sets `XLA_FLAGS` or the CPU affinity
+on import. The CLI and the benchmark scripts call `configure_cpu()` before JAX starts, and
+a user can call it first thing in their own program (docs/cpu.md):
 
-`enable_cpu_fast_math()` only ever adds the flags when the user has not set `XLA_FLAGS`
-themselves and JAX has not initialised a backend yet (the flags are read once, then). It
-is called on import of `jaxsafe.scenes` and `jaxsafe.dynamics.mjx`; import those before
-running any JAX computation, or export the flags yourself:
+    import jaxsafe
+    jaxsafe.configure_cpu()   # before any JAX computation
+    ...
 
-    export XLA_FLAGS="--xla_cpu_enable_fast_math=true \
---xla_cpu_fast_math_honor_nans=true --xla_cpu_fast_math_honor_infs=true"
-
-The flags only affect XLA's CPU backend; on GPU they are inert.
+Two settings:
+  fast math   XLA's CPU defaults make MJX very slow for a hinge-joint arm (MJX kinematics on
+              32 worlds ran 643 ms per call with the defaults, 2.9 ms with fast math; joint
+              positions after 40 steps differed by at most 6e-8). NaN and inf stay honoured,
+              so non-finite values are still detected and propagated.
+  Eigen pool  vmapped programs can hang inside XLA's multithreaded Eigen thread pool on the
+              CPU (every thread idle, the result never ready), a known XLA CPU problem
+              reported by other projects; `--xla_cpu_multi_thread_eigen=false` avoids it
+              (docs/cpu.md cites the reports).
+The flags are read once, when JAX creates its first backend; later changes do nothing, so
+`configure_cpu` then warns and leaves the environment alone. On a GPU they are inert.
 """
 
 from __future__ import annotations
@@ -22,13 +27,20 @@ import os
 import sys
 import warnings
 
-__all__ = ["CPU_FAST_MATH_FLAGS", "enable_cpu_fast_math", "backend_initialised"]
+__all__ = [
+    "CPU_FAST_MATH_FLAGS",
+    "EIGEN_SINGLE_THREAD_FLAG",
+    "configure_cpu",
+    "enable_cpu_fast_math",
+    "backend_initialised",
+]
 
 CPU_FAST_MATH_FLAGS = (
     "--xla_cpu_enable_fast_math=true "
     "--xla_cpu_fast_math_honor_nans=true "
     "--xla_cpu_fast_math_honor_infs=true"
 )
+EIGEN_SINGLE_THREAD_FLAG = "--xla_cpu_multi_thread_eigen=false"
 
 
 def backend_initialised() -> bool:
@@ -43,22 +55,62 @@ def backend_initialised() -> bool:
         return True
 
 
-def enable_cpu_fast_math() -> bool:
-    """Adds the fast-math flags to XLA_FLAGS if the user set none. Returns True if set now.
+def _flag_name(flag: str) -> str:
+    return flag.split("=", 1)[0]
 
-    Leaves an existing XLA_FLAGS untouched (the user's choice wins). Warns when the flags
-    would be set too late to matter (a backend already exists), since MJX on CPU is then
-    two orders of magnitude slower.
+
+def configure_cpu(*, fast_math: bool = True, multi_thread_eigen: bool = False) -> bool:
+    """Sets XLA's CPU flags for jaxsafe (fast math, Eigen's thread pool) before JAX starts.
+
+    Call it before any JAX computation. Flags the user already put in `XLA_FLAGS` win: only
+    flags whose names are absent are appended. Never touches the CPU affinity.
+
+    Args:
+      fast_math: add XLA's CPU fast-math flags (NaN and inf honoured): MJX on the CPU is two
+        orders of magnitude slower without them.
+      multi_thread_eigen: False adds `--xla_cpu_multi_thread_eigen=false`, which avoids the
+        hang of vmapped programs in XLA's multithreaded Eigen pool (docs/cpu.md); True
+        keeps XLA's default threading.
+    Returns:
+      True if `XLA_FLAGS` was changed now. Once JAX has started a backend the flags can no
+      longer take effect: then it warns (RuntimeWarning), changes nothing, returns False.
     """
+    wanted = []
+    if fast_math:
+        wanted += CPU_FAST_MATH_FLAGS.split()
+    if not multi_thread_eigen:
+        wanted.append(EIGEN_SINGLE_THREAD_FLAG)
+    current = os.environ.get("XLA_FLAGS", "")
+    present = {_flag_name(f) for f in current.split()}
+    missing = [f for f in wanted if _flag_name(f) not in present]
+    if not missing:
+        return False
+    if backend_initialised():
+        warnings.warn(
+            "jaxsafe.configure_cpu: JAX's backend has already started, so XLA's CPU flags "
+            f"can no longer change; nothing was set. Call it before any JAX computation, or "
+            f'export XLA_FLAGS="{" ".join(wanted)}".',
+            RuntimeWarning,
+            stacklevel=2,
+        )
+        return False
+    os.environ["XLA_FLAGS"] = " ".join([*current.split(), *missing])
+    return True
+
+
+def enable_cpu_fast_math() -> bool:
+    """The fast-math flags only, and only where `XLA_FLAGS` is unset (the user's choice
+    wins). Kept for callers of the earlier private helper; prefer `configure_cpu`.
+    Returns True if set now; warns when JAX has already started."""
     if "XLA_FLAGS" in os.environ:
         return False
     if backend_initialised():
         warnings.warn(
-            "jaxsafe: JAX's backend started before jaxsafe could set XLA's CPU fast-math "
-            "flags; MJX on CPU will be very slow. Import jaxsafe.scenes before any JAX "
+            "jaxsafe: JAX's backend started before XLA's CPU fast-math flags could be set; "
+            "MJX on CPU will be very slow. Call jaxsafe.configure_cpu() before any JAX "
             f'computation, or export XLA_FLAGS="{CPU_FAST_MATH_FLAGS}".',
             RuntimeWarning,
-            stacklevel=3,
+            stacklevel=2,
         )
         return False
     os.environ["XLA_FLAGS"] = CPU_FAST_MATH_FLAGS

@@ -7,6 +7,10 @@ jaxsafe sensitivity  a (gamma, d_safe) sweep of the point robot's outcome rates 
                   gradients of smooth outcome measures drawn over it (PNG)
 jaxsafe train     collect obstacle-unaware expert demonstrations in MJX and train the
                   tabletop flow-matching policy (npz + json checkpoint)
+
+Every command sets XLA's CPU flags before JAX starts (`jaxsafe.configure_cpu`: fast math,
+Eigen's single-threaded pool; flags already in XLA_FLAGS win). Nothing pins the process to
+a CPU core unless asked (`jaxsafe train --one-core`).
 """
 
 from __future__ import annotations
@@ -111,12 +115,13 @@ def _sensitivity(args) -> None:
 
 
 def _serial_cpu() -> str:
-    """Runs XLA's CPU work on one core with Eigen's threading off, before JAX starts.
+    """Runs XLA's CPU work on one core with Eigen's threading off, before JAX starts:
+    `jaxsafe train --one-core`, only when the user asks.
 
     On the 2-core CPU this was developed on (jax 0.10.2), vmapped MJX programs of 32 or
     more worlds hung at random inside XLA's CPU runtime with its default threading (every
-    thread idle, the result never ready; also with Eigen's threading off alone); pinned to
-    one core they always ran. Leaves a user's own XLA_FLAGS alone. Returns what it did.
+    thread idle, the result never ready; docs/cpu.md); pinned to one core they always ran.
+    Leaves a user's own XLA_FLAGS alone. Returns what it did.
     """
     import os
 
@@ -133,10 +138,17 @@ def _serial_cpu() -> str:
     return f"XLA on CPU core {core} only (--all-cores to use every core)"
 
 
+def _configure_cpu() -> None:
+    """XLA's CPU flags for every command, before JAX starts (no CPU pinning)."""
+    from jaxsafe import _xla_flags
+
+    _xla_flags.configure_cpu()
+
+
 def _train(args) -> None:
     import dataclasses
 
-    if not args.all_cores:
+    if args.one_core:
         print(_serial_cpu(), flush=True)
     from jaxsafe.policies import trained
 
@@ -179,12 +191,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     train.add_argument("--episodes", type=int, default=None, help="demonstrations per task")
     train.add_argument("--steps", type=int, default=None, help="optimiser steps")
     train.add_argument(
-        "--all-cores",
+        "--one-core",
         action="store_true",
-        help="keep XLA's default CPU threading (it hung MJX batches on a 2-core CPU; on a "
-        "GPU the pinning only slows the host side)",
+        help="pin the process to one CPU core (with Eigen's threading off) if MJX batches "
+        "still hang on your CPU (docs/cpu.md); on a GPU it only slows the host side",
     )
+    # The earlier opt-out of the pinning, now the default: accepted and ignored.
+    train.add_argument("--all-cores", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.command != "train" or not args.one_core:
+        _configure_cpu()
     if args.command == "demo":
         if args.episodes < 1:
             parser.error("--episodes must be >= 1")

@@ -1,10 +1,12 @@
 """Strict JAX for the whole suite (as equinox's tests do), a float64 fixture, and XLA's CPU
-fast-math flags (NaN/inf honoured) so MJX tests run at a usable speed; they must be set
-before JAX starts a backend, hence here, before any test runs."""
+flags for the suite (`jaxsafe.configure_cpu`: fast math with NaN/inf honoured, so MJX tests
+run at a usable speed, and Eigen's single-threaded pool, which avoids the hang of vmapped
+programs in docs/cpu.md); they must be set before JAX starts a backend, hence here, before
+any test runs. Importing jaxsafe itself sets nothing (tests/test_layers.py checks it)."""
 
-from jaxsafe import _xla_flags
+import jaxsafe
 
-_xla_flags.enable_cpu_fast_math()
+jaxsafe.configure_cpu()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

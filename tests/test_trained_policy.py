@@ -258,8 +258,9 @@ def test_episodes_become_chunks_padded_with_the_finished_action():
 
 @pytest.mark.skipif(not hasattr(__import__("os"), "sched_setaffinity"), reason="Linux only")
 def test_train_cli_runs_xla_serially_unless_told():
-    # `jaxsafe train` pins XLA's CPU work to one core with Eigen's threading off before JAX
-    # starts (the workaround for the MJX hangs in the README); a user's XLA_FLAGS stay.
+    # `jaxsafe train --one-core` (opt-in: the default pins nothing) runs XLA's CPU work on
+    # one core with Eigen's threading off before JAX starts (docs/cpu.md); a user's
+    # XLA_FLAGS stay.
     import os
     import subprocess
     import sys

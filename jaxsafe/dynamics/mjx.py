@@ -19,25 +19,21 @@ In free motion, away from joint limits and the workspace box, it agrees with
 tracking error: <= 1e-3 m over a 10-step chunk at full speed (measured ~1e-4 m; the
 bound is the test's, see there for the arithmetic).
 
-Importing this module sets XLA's CPU fast-math flags when `XLA_FLAGS` is unset and JAX
-has not started (see `jaxsafe._xla_flags`).
+MJX on the CPU wants XLA's fast-math flags: call `jaxsafe.configure_cpu()` before any JAX
+computation (importing this module changes nothing).
 """
 
-from jaxsafe import _xla_flags
+import dataclasses
+from typing import Any
 
-_xla_flags.enable_cpu_fast_math()
+import jax
+import jax.numpy as jnp
+from mujoco import mjx
 
-import dataclasses  # noqa: E402
-from typing import Any  # noqa: E402
-
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-from mujoco import mjx  # noqa: E402
-
-from jaxsafe.barriers import ArmTrajectory  # noqa: E402
-from jaxsafe.dynamics.normalize import IdentityNormalizer  # noqa: E402
-from jaxsafe.scenes import controller as ctl  # noqa: E402
-from jaxsafe.scenes import tabletop  # noqa: E402
+from jaxsafe.barriers import ArmTrajectory
+from jaxsafe.dynamics.normalize import IdentityNormalizer
+from jaxsafe.scenes import controller as ctl
+from jaxsafe.scenes import tabletop
 
 __all__ = ["MJXPredictor", "link_capsules"]
 

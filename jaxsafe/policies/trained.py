@@ -30,26 +30,20 @@ state-based policies see it):
 
 from __future__ import annotations
 
-# collect and rollout run MJX: XLA's CPU fast-math flags must be set before JAX starts
-# (`jaxsafe._xla_flags`), and loading a policy already starts it.
-from jaxsafe import _xla_flags
+import dataclasses
+import json
+import math
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, NamedTuple
 
-_xla_flags.enable_cpu_fast_math()
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
 
-import dataclasses  # noqa: E402
-import json  # noqa: E402
-import math  # noqa: E402
-import time  # noqa: E402
-from collections.abc import Sequence  # noqa: E402
-from pathlib import Path  # noqa: E402
-from typing import Any, NamedTuple  # noqa: E402
-
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-import optax  # noqa: E402
-
-from jaxsafe.dynamics.normalize import QuantileNormalizer  # noqa: E402
+from jaxsafe.dynamics.normalize import QuantileNormalizer
 
 __all__ = [
     "TASKS",

@@ -8,19 +8,15 @@
     >>> state = jax.jit(env.step)(state, a)     # a: (7,) normalised action
 
 The registry maps names to `functools.partial` factories (mujoco_playground's way), so
-`make` builds a scene only when asked. Importing this package sets XLA's CPU fast-math
-flags if `XLA_FLAGS` is unset and JAX has not started yet (see `jaxsafe._xla_flags`):
-MJX on CPU is two orders of magnitude slower without them.
+`make` builds a scene only when asked. Importing this package changes nothing in the
+process; MJX on the CPU is two orders of magnitude slower without XLA's fast-math flags,
+so call `jaxsafe.configure_cpu()` before any JAX computation (docs/cpu.md).
 """
 
-from jaxsafe import _xla_flags
-
-_xla_flags.enable_cpu_fast_math()
-
-import functools  # noqa: E402
-import importlib  # noqa: E402
-from collections.abc import Callable  # noqa: E402
-from typing import Any  # noqa: E402
+import functools
+import importlib
+from collections.abc import Callable
+from typing import Any
 
 __all__ = [
     "scenarios",
