@@ -143,7 +143,8 @@ def test_adapter_gives_the_direct_chunk_openpi_convention(shipped, batched):
     config = jaxsafe.SafetyConfig()
     noise = jax.random.normal(jax.random.PRNGKey(7), (H, D))
     step, stats = _openpi_style(shipped, obs, batched)
-    g = adapters.guard(step, stats, takes_obs=False, batched=batched)
+    # eps=0: the shipped policy was trained without openpi's 1e-6 (guard's default).
+    g = adapters.guard(step, stats, takes_obs=False, batched=batched, eps=0.0)
     direct_pred = jaxsafe.SingleIntegrator(normalizer=shipped.normalizer)
 
     def run(field, predictor, o):
@@ -198,13 +199,14 @@ def test_adapter_forward_convention_matches(shipped):
 
 def test_normalizer_from_stats_modes():
     stats = {"mean": [0.1] * 32, "std": [2.0] * 32, "q01": [-1.0] * 32, "q99": [3.0] * 32}
-    q = adapters.normalizer_from_stats({"actions": stats}, dims=7)
+    # eps=0 for round figures; openpi's 1e-6 (the default) is tested in test_adapters.py.
+    q = adapters.normalizer_from_stats({"actions": stats}, dims=7, eps=0.0)
     assert isinstance(q, jaxsafe.QuantileNormalizer) and q.q01.shape == (7,)
     x = jnp.zeros((H, 32))
     a = q.unnormalize(x)
     np.testing.assert_allclose(a[:, :7], 1.0)  # (0 + 1) / 2 * 4 - 1
     np.testing.assert_array_equal(a[:, 7:], 0.0)  # padding passes through
-    m = adapters.normalizer_from_stats(stats, use_quantiles=False)
+    m = adapters.normalizer_from_stats(stats, use_quantiles=False, eps=0.0)
     np.testing.assert_allclose(m.unnormalize(jnp.ones((2, 32))), 2.1)
     with pytest.raises(ValueError, match="lack"):
         adapters.normalizer_from_stats({"mean": [0.0]})
