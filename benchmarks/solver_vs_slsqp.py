@@ -22,6 +22,7 @@ Run from the repository root:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -168,12 +169,13 @@ def _stack(instances, dtype):
     return {key: jnp.asarray(np.stack(v), dtype) for key, v in out.items()}
 
 
-# Benchmarked variants: name -> keyword options of jaxsafe.correct.
+# Benchmarked variants: name -> (method, options of its options object).
 VARIANTS = {
-    "sqp": dict(method="sqp"),
-    "sqp-euclid": dict(method="sqp", curvature=False),
-    "auglag": dict(method="auglag"),
-    "interior": dict(method="interior"),
+    "auto": ("auto", {}),
+    "sqp": ("sqp", {}),
+    "sqp-euclid": ("sqp", {"curvature": False}),
+    "auglag": ("auglag", {}),
+    "interior": ("interior", {}),
 }
 
 
@@ -192,6 +194,11 @@ def _solver(method, gamma, d_safe, dtype, max_iters=None):
         dt=jnp.asarray(0.05, dtype), scale=jnp.asarray(STEP / 0.05, dtype)
     )
 
+    name, fields = VARIANTS[method]
+    variant = jaxsafe.solvers.resolve_method(name, predictor)
+    if fields:
+        variant = dataclasses.replace(variant, **fields)
+
     def one(actions, p0, centers, radii):
         return jaxsafe.correct(
             actions,
@@ -199,8 +206,8 @@ def _solver(method, gamma, d_safe, dtype, max_iters=None):
             jaxsafe.Spheres(centers, radii),
             config,
             predictor,
+            method=variant,
             max_iters=max_iters,
-            **VARIANTS[method],
         )
 
     batched = jax.vmap(one)

@@ -4,8 +4,8 @@ Notation (single sample; batch with `jax.vmap`):
   H              chunk length (actions), so a trajectory has H + 1 points, j = 0..H
   K              number of obstacles
   positions      (H+1, 3) predicted end-effector centres, metres (p_0 is the current one)
-  B              (H+1, K) barrier values  B_jk = d(p_j, O_k) - d_safe  (paper eq. 10), metres
-  residuals      (H, K)   B_j - (1 - gamma) B_{j-1}, j = 1..H (paper eq. 11); >= 0 is safe
+  B              (H+1, K) barrier values  B_jk = d(p_j, O_k) - d_safe  (paper eq. 8), metres
+  residuals      (H, K)   B_j - (1 - gamma) B_{j-1}, j = 1..H (paper eq. 9); >= 0 is safe
 
 The constraint  B_j >= (1 - gamma) B_{j-1}  is the discrete-time exponential CBF
 condition; with B_0 >= 0 it implies B_j >= (1 - gamma)^j B_0 >= 0 for every j.
@@ -26,6 +26,7 @@ __all__ = [
     "SafetyConfig",
     "barrier_values",
     "barrier_derivatives",
+    "chain_weights",
     "cbf_residuals",
     "Mode",
     "ArmTrajectory",
@@ -39,7 +40,7 @@ _DISTANCES = ("approximate", "exact")
 
 @dataclasses.dataclass(frozen=True)
 class SafetyConfig:
-    """Parameters of the safety constraints (the paper's Table 1 by default).
+    """Parameters of the safety constraints (the paper's Table 3 by default).
 
     Attributes:
       semi_axes: (3,) semi-axes of the end-effector ellipsoid, metres, > 0.
@@ -93,7 +94,7 @@ def _distance_fn(config: SafetyConfig) -> Callable[..., jax.Array]:
 def barrier_values(
     positions: jax.Array, obstacles: geometry.Spheres, config: SafetyConfig
 ) -> jax.Array:
-    """Barrier values B_jk = d(p_j, O_k) - d_safe (paper eq. 10).
+    """Barrier values B_jk = d(p_j, O_k) - d_safe (paper eq. 8).
 
     Args:
       positions: (H+1, 3) end-effector centres, metres; or an `ArmTrajectory`, for which
@@ -147,11 +148,32 @@ def barrier_derivatives(
     )
 
 
+def chain_weights(gamma: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The discrete-time CBF chain (paper eq. 9) as a two-term linear recurrence.
+
+    The constraint on transition j is  w_now B_j + w_prev B_{j-1} >= 0; eq. 9,
+    B_j >= (1 - gamma) B_{j-1}, is w_now = 1, w_prev = -(1 - gamma). This is the chain's
+    one definition: `residuals_from_barriers` and every solver (the dense methods through
+    it, the banded interior point through these weights, in its rows, their Jacobian and
+    the Newton matrix) build their constraints from it, so another linear class-K rate is
+    one edit here.
+
+    Args:
+      gamma: () CBF decay rate in (0, 1].
+    Returns:
+      (w_prev, w_now), each with gamma's shape and dtype.
+    """
+    gamma = jnp.asarray(gamma)
+    return gamma - 1.0, jnp.ones_like(gamma)
+
+
 def residuals_from_barriers(barriers: jax.Array, gamma: jax.Array, mode: Mode) -> jax.Array:
-    """B_j - (1 - gamma) B_{j-1} from (H+1, K) barrier values: (H, K), or (1, K) single-step."""
+    """The chain's residuals (eq. 9, `chain_weights`) from (H+1, K) barrier values:
+    (H, K) w_now B_j + w_prev B_{j-1} for j = 1..H, or (1, K) single-step."""
     if mode not in _MODES:
         raise ValueError(f"mode must be one of {_MODES}; got {mode!r}")
-    res = barriers[1:] - (1.0 - gamma) * barriers[:-1]
+    w_prev, w_now = chain_weights(gamma)
+    res = w_now * barriers[1:] + w_prev * barriers[:-1]
     return res[:1] if mode == "single_step" else res
 
 
@@ -163,7 +185,7 @@ def cbf_residuals(
     predictor: Callable[[jax.Array, Any], jax.Array],
     mode: Mode = "trajectory",
 ) -> jax.Array:
-    """Residuals of the discrete-time CBF chain (paper eq. 11's constraints).
+    """Residuals of the discrete-time CBF chain (paper eq. 9).
 
     Args:
       actions: (H, d) action chunk in the predictor's input units.

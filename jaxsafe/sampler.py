@@ -7,7 +7,7 @@ Notation (single sample; batch with `jax.vmap`):
 
 One scan step i:
   A <- A + dtau * v(A, tau_i, obs)                 Euler step (eq. 1)
-  if i is scheduled:  A <- correct(A, ...).actions  min-norm CBF correction (eq. 11)
+  if i is scheduled:  A <- correct(A, ...).actions  min-norm CBF correction (eq. 10)
   record min_jk B_jk(A), ||delta||, solver status
 
 The four methods are one code path; the method only picks which constraint set is solved
@@ -40,41 +40,15 @@ __all__ = ["Sample", "sample", "METHODS"]
 
 Method = Literal["none", "single_step", "posthoc_trajectory", "trajectory"]
 METHODS = ("none", "single_step", "posthoc_trajectory", "trajectory")
-# The sampler's default solver. Inside the guided loop the safeguarded augmented
-# Lagrangian was feasible on 240 of 240 random-scene chunks where SQP (20 iterations) left
-# 7 infeasible, and it compiled and ran the same test about 18x faster on the CPU
-# (tests/test_sampler.py's random-scene case; `jaxsafe.correct` alone defaults to SQP,
-# which passes its KKT test more often on single solves: benchmarks/solver_vs_slsqp.py).
-SOLVER_METHOD = "auglag"
-# With the single-integrator predictor on the CPU the corrections default to the interior
-# point: at batch 1024 with the 4 x 512 MLP the guided sampler ran 2.1x the unguided one's
-# time against 23.1x with the augmented Lagrangian, a single chunk 2.63 ms against 10.5 ms
-# (benchmarks/sampler_throughput.py, one pinned core; see the README). On a GPU its many
-# small sequential kernels (the block Cholesky's scan over the chunk, the compaction
-# stages) lose to the augmented Lagrangian's dense steps: 6,796 guided chunks/s at batch
-# 1024 on an H200 against 63,677/s for the augmented Lagrangian on an H100, so other
-# backends keep that.
-SINGLE_INTEGRATOR_SOLVER_METHOD = "interior"
-# Solver iterations of the guidance corrections (every scheduled step but the last). On the
-# point robot (`jaxsafe demo`'s 100 "trajectory" episodes) 3 gave 1 % collisions and 0 %
-# deadlocks against 3 % / 1 % with the full 30 at every step, in a quarter of the time:
-# the next Euler step absorbs an inexact correction, and the last one, at full budget, is
-# what makes the chunk safe.
-GUIDE_ITERS = 3
-# The interior point's guidance budget is its full budget (None): a short budget has to be
-# differentiated through its iterations (`diff="unrolled"`), which runs the solver under
-# the plain vmap, while converged corrections are differentiated implicitly and run as one
-# batched kernel with lane compaction (`jaxsafe._interior`). The full budget was faster
-# at every size measured (4 x 512 MLP, one pinned core: 0.52 against 0.67 ms per chunk at
-# batch 1024 with a budget of 6, 2.05 against 4.11 ms for one chunk) and its corrections
-# are converged ones (after 3 iterations they were up to 2.5x the converged ones).
-GUIDE_ITERS_BY_METHOD = {"sqp": GUIDE_ITERS, "auglag": GUIDE_ITERS, "interior": None}
-
-
-def _default_method(predictor) -> str:
-    if isinstance(predictor, SingleIntegrator) and jax.default_backend() == "cpu":
-        return SINGLE_INTEGRATOR_SOLVER_METHOD
-    return SOLVER_METHOD
+# Solver iterations of the guidance corrections (every scheduled step but the last), by
+# algorithm: the next Euler step absorbs an inexact correction, and the last one, at full
+# budget with its fallbacks, is what makes the chunk safe. The interior point's is its full
+# budget (None): a short budget would have to be differentiated through its iterations
+# (`diff="unrolled"`), which runs it under the plain vmap instead of its batched kernel.
+# docs/solvers.md has the measurements.
+GUIDE_ITERS_BY_METHOD = {"sqp": 3, "auglag": 3, "interior": None}
+# (H, d) without noise to take them from: pi0.5-LIBERO's horizon and LIBERO's action dims.
+_DEFAULT_SHAPE = (10, 7)
 
 
 class Sample(NamedTuple):
@@ -203,16 +177,17 @@ def _validate(
                 f"solver_options has unknown keys {unknown}; expected a subset of {allowed} "
                 f"(sample sets {_OWN_SOLVER_OPTIONS} from its method)"
             )
-        method_name = solver_options.get("method", _default_method(predictor))
-        if method_name not in solvers.METHODS:
-            raise ValueError(
-                f"solver_options['method'] must be one of {solvers.METHODS}; got {method_name!r}"
-            )
+        solvers.resolve_method(solver_options.get("method", "auto"), predictor)
     if noise is None:
         _validate_key(key)
-    elif _checks.is_concrete(noise):
-        _checks.check_shape("noise", noise, (horizon, action_dim))
-        _checks.check_finite("noise", noise)
+    else:
+        if np.shape(noise) != (horizon, action_dim):
+            raise ValueError(
+                f"noise must have shape ({horizon}, {action_dim}) (horizon, action_dim); "
+                f"got shape {np.shape(noise)}"
+            )
+        if _checks.is_concrete(noise):
+            _checks.check_finite("noise", noise)
     if isinstance(predictor, SingleIntegrator):
         if np.shape(p0) != (3,):
             raise ValueError(
@@ -249,8 +224,8 @@ def sample(
     *,
     method: Method = "trajectory",
     num_steps: int = 10,
-    horizon: int = 10,
-    action_dim: int = 7,
+    horizon: int | None = None,
+    action_dim: int | None = None,
     noise: jax.Array | None = None,
     correct_from: int = 0,
     return_trace: bool = False,
@@ -270,20 +245,21 @@ def sample(
       config: the safety constraints (semi-axes, d_safe, gamma).
       predictor: `(actions (H, d), p0) -> (H+1, 3)` positions in metres.
       method: "none", "single_step", "posthoc_trajectory" or "trajectory" (module doc).
-      num_steps: N Euler steps. horizon: H. action_dim: d (>= 3; dims 0-2 translate).
+      num_steps: N Euler steps.
+      horizon, action_dim: H and d (>= 3; dims 0-2 translate). None: `noise`'s shape when
+        noise is given (a 50 x 32 pi0 chunk needs no more), else 10 and 7.
       noise: (H, d) initial chunk replacing the draw from `key`.
       correct_from: first Euler step (0-based) corrected by "trajectory".
       return_trace: also return every intermediate chunk (for plots).
       solver_options: keyword options of `jaxsafe.correct` (method, max_iters,
-        action_bound, ...); the method defaults to "interior" for a `SingleIntegrator`
-        predictor on the CPU backend (`SINGLE_INTEGRATOR_SOLVER_METHOD`), else
-        `SOLVER_METHOD` ("auglag").
+        action_bound, polish, ...); the method defaults to "auto", chosen by the
+        predictor's structure as `jaxsafe.correct` chooses it.
       guide_iters: solver iterations (`max_iters`) of the corrections before the last
         Euler step, whose corrections only guide the next denoising step (which absorbs
         them); the last step's correction, which makes the chunk safe, keeps the full
         budget. "auto" (default): `GUIDE_ITERS_BY_METHOD` of the solver method (3 for
-        the augmented Lagrangian, the full budget for the interior point); None uses the
-        full budget at every step.
+        the dense methods, the full budget for the interior point); None uses the full
+        budget at every step.
         The guidance corrections are differentiated through their iterations
         (`diff="unrolled"`); `solver_options["diff"]` applies to the last one. Static.
     Returns:
@@ -293,6 +269,11 @@ def sample(
         value and what was expected. Concrete `noise` and `p0` must be finite; traced ones
         (under jit or vmap) with NaN/inf are flagged NONFINITE_INPUT per sample instead.
     """
+    shape = np.shape(noise) if noise is not None else ()
+    if horizon is None:
+        horizon = shape[0] if len(shape) == 2 else _DEFAULT_SHAPE[0]
+    if action_dim is None:
+        action_dim = shape[1] if len(shape) == 2 else _DEFAULT_SHAPE[1]
     _validate(
         velocity_fn,
         key,
@@ -310,9 +291,10 @@ def sample(
         solver_options,
         guide_iters,
     )
-    options = {"method": _default_method(predictor), **(solver_options or {})}
+    options = dict(solver_options or {})
+    options["method"] = solvers.resolve_method(options.get("method", "auto"), predictor)
     if guide_iters == "auto":
-        guide_iters = GUIDE_ITERS_BY_METHOD[options["method"]]
+        guide_iters = GUIDE_ITERS_BY_METHOD[options["method"].name]
     mode, first = _schedule(method, num_steps, correct_from)
     dtype = jnp.result_type(float)
     x0 = jax.random.normal(key, (horizon, action_dim), dtype) if noise is None else noise
@@ -325,11 +307,8 @@ def sample(
         return jnp.min(b, initial=jnp.inf)
 
     def solve(chunk, **budget):
-        # Cold starts: the solver's own start (the closed form of the most violated
-        # constraint) beat warm-starting from the previous Euler step's multipliers, which
-        # after the field's next step can point at the wrong active set (measured: 3 of
-        # 192 random-scene chunks left infeasible warm, 0 cold). With fixed iteration
-        # budgets a warm start would not have saved time anyway.
+        # Cold starts: warm-starting from the previous Euler step's multipliers can point
+        # at the wrong active set once the field has moved the chunk (docs/solvers.md).
         return solvers.correct(
             chunk, p0, obstacles, config, predictor, mode=mode, **{**options, **budget}
         )

@@ -82,8 +82,19 @@ CORRECT_CASES = {
     "diff": (dict(diff="magic"), ["diff", "'magic'", "'implicit'"]),
     "max_iters 0": (dict(max_iters=0), ["max_iters", "0", "positive int"]),
     "max_iters float": (dict(max_iters=2.5), ["max_iters", "2.5", "positive int"]),
-    "inner_iters": (dict(inner_iters=0), ["inner_iters", "0", "positive int"]),
-    "qp_iters": (dict(qp_iters=(0, 0)), ["qp_iters", "(0, 0)", "not both 0"]),
+    "inner_iters": (
+        dict(method=jaxsafe.solvers.AugLag(inner_iters=0)),
+        ["inner_iters", "0", "positive int"],
+    ),
+    "qp_iters": (
+        dict(method=jaxsafe.solvers.SQP(qp_iters=(0, 0))),
+        ["qp_iters", "(0, 0)", "not both 0"],
+    ),
+    "method object": (dict(method=3), ["method", "int", "options object"]),
+    "interior needs structure": (
+        dict(method="interior", predictor=lambda a, p: PREDICTOR(a, p)),
+        ["interior", "AffinePredictor", "'auto'"],
+    ),
     "bound negative": (dict(action_bound=-1.0), ["action_bound", "-1", "(0, inf]"]),
     "bound zero": (dict(action_bound=0.0), ["action_bound", "0", "(0, inf]"]),
     "bound nan": (dict(action_bound=np.nan), ["action_bound", "nan", "finite"]),

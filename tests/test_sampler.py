@@ -214,8 +214,8 @@ def test_guide_iters_budgets_only_the_guidance_steps():
     differently, so to float32 rounding: 1e-5 action units on O(1) entries)."""
     full = jax.jit(lambda k: _sample("trajectory", k, guide_iters=None))(jax.random.key(3))
     # The sampler's default solver for this predictor, at its default budget.
-    method = sampler._default_method(PREDICTOR)
-    budget = solvers._DEFAULT_ITERS[method]
+    method = solvers.resolve_method("auto", PREDICTOR).resolved(has_bound=False)
+    budget = method.max_iters
     same = jax.jit(
         lambda k: _sample(
             "trajectory",

@@ -87,7 +87,7 @@ def test_reference_jacobian_matches_jax(x64):
     [
         dict(method="sqp"),
         dict(method="auglag"),
-        dict(method="sqp", curvature=False),
+        dict(method=jaxsafe.solvers.SQP(curvature=False)),
     ],
     ids=["sqp", "auglag", "sqp-euclid"],
 )
@@ -314,7 +314,7 @@ def test_interior_batch_equals_single_calls(x64, monkeypatch):
     # trailing, on the CPU padded to an odd multiple of 16 lanes with copies of the first
     # chunk, and from 128 lanes on, whenever at most half of a batch's lanes still run,
     # gathers those into a batch of about half the size, rounded up to such a count (600 ->
-    # 624 lanes, then 336 -> 176 -> 112 -> 80 -> 48; jaxsafe._interior's compaction) and
+    # 624 lanes, then 336 -> 176 -> 112 -> 80 -> 48; jaxsafe.solvers.interior.s compaction) and
     # scatters the answers back. Batches above _TILE_LANES run in tiles, one kernel call
     # each: here 256, so 3 tiles of 208 lanes (24 of them padding) compacted to 112 -> 80 ->
     # 48. Each lane's iterates are its own,
@@ -323,7 +323,7 @@ def test_interior_batch_equals_single_calls(x64, monkeypatch):
     # differently when vectorised; a lane then stops on the other side of the KKT tolerance
     # (1e-7 in float64) and its delta moves by about that, so 1e-6 action units, far below
     # what mixing up lanes would give (deltas of O(0.1-1)).
-    from jaxsafe import _interior
+    from jaxsafe.solvers import interior as _interior
 
     instances = ref.make_instances(600, "paper", 11)
     stack = ref._stack(instances, jnp.float64)  # every instance padded to K = 4

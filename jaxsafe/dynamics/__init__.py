@@ -7,5 +7,12 @@ normalisers map a model's normalised action space to environment units.
 
 from jaxsafe.dynamics.integrator import SingleIntegrator
 from jaxsafe.dynamics.normalize import IdentityNormalizer, MeanStdNormalizer, QuantileNormalizer
+from jaxsafe.dynamics.protocol import AffinePredictor
 
-__all__ = ["SingleIntegrator", "QuantileNormalizer", "MeanStdNormalizer", "IdentityNormalizer"]
+__all__ = [
+    "AffinePredictor",
+    "SingleIntegrator",
+    "QuantileNormalizer",
+    "MeanStdNormalizer",
+    "IdentityNormalizer",
+]

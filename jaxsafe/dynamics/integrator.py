@@ -1,4 +1,4 @@
-"""The paper's single-integrator predictor (eq. 7).
+"""The paper's single-integrator predictor (eq. 7), an `AffinePredictor`.
 
 Notation: actions (H, d), of which the first three dims are end-effector translational
 velocity commands (in the normaliser's input units); p0 (3,) the current end-effector
@@ -51,6 +51,13 @@ class SingleIntegrator:
     def step_length(self) -> jax.Array:
         """Metres travelled per step per unit of action."""
         return self.dt * self.scale
+
+    def step_gains(self, actions: jax.Array) -> jax.Array:
+        """(3,) metres per unit of a_j[:3] per step on each axis: dt * scale times the
+        normaliser's per-axis slope (`jaxsafe.dynamics.AffinePredictor`)."""
+        ones = jnp.ones_like(actions[:1])
+        _, slope = jax.jvp(self.normalizer.unnormalize, (actions[:1],), (ones,))
+        return self.step_length * slope[0, :3]
 
     def __call__(self, actions: jax.Array, p0: jax.Array) -> jax.Array:
         velocity = self.normalizer.unnormalize(actions)[..., :3]

@@ -1,11 +1,11 @@
-"""A primal-dual interior-point solver for the single integrator's CBF chain (eq. 11).
+"""A primal-dual interior point for the CBF-chain correction of integrator predictors (eq. 10).
 
 With the single-integrator predictor (any per-axis affine normaliser) the positions are
 p_j = pbar_j + c * y_j, where y_j = sum_{i<j} delta_i (action units, j = 1..H, y_0 = 0)
 and c (3,) the metres per action unit per step on each axis. In y the problem is banded:
 
   min 1/2 sum_i ||delta_i||^2 = 1/2 y^T (T kron I3) y,   T = tridiag(-1, 2, -1), T_HH = 1
-  s.t. ghat_jk(y) = (B_k(p_j) - (1 - gamma) B_k(p_{j-1})) / cbar >= 0     (j = 1..Hc)
+  s.t. ghat_jk(y) = (w_now B_k(p_j) + w_prev B_k(p_{j-1})) / cbar >= 0    (j = 1..Hc)
        lo <= delta_i = y_{i+1} - y_i <= hi                                (optional)
 
 Every row touches two consecutive points, so the Newton matrix of the barrier problem is
@@ -26,7 +26,9 @@ Layout. The kernel works on component-first arrays with the batch ("lanes") trai
   y, lo, hi   (3, H, *L)        points' displacement, box on delta (action units)
   pbar        (3, H+1, *L)      the uncorrected trajectory, metres
   a           (3, H+1, K, *L)   c * grad B_k(p_j) / cbar: row jk's gradient is a[:, j] on
-                                y_j and -(1 - gamma) a[:, j-1] on y_{j-1}
+                                y_j and -(1 - gamma) a[:, j-1] on y_{j-1} (the chain's
+                                weights w_now = 1, w_prev = -(1 - gamma), from
+                                `jaxsafe.barriers.chain_weights`, scale the two)
   curv        3 x 3 lists of (H+1, K, *L): c c^T hess B_k(p_j) / cbar
   rows        a tuple: CBF rows (Hc, K, *L), then hi - delta and delta - lo (3, H, *L)
 and every contraction over a component or an obstacle is an explicit sum of slices,
@@ -44,13 +46,17 @@ test and stays frozen), and a batch runs until its slowest lane stops.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from jaxsafe import barriers, geometry
+from jaxsafe.solvers import problem
+
+__all__ = ["Interior", "solve"]
 
 # Fraction to the boundary and the starting complementarity s * lam (action units).
 _TAU = 0.995
@@ -62,6 +68,34 @@ _SLACK_FLOOR = 1.0
 # SLSQP from delta = 0 (float32, 1,000 paper instances: 98.8 % within 1.01x of SLSQP's
 # objective with the curvature from the start, 99.2 % after 5 Gauss-Newton iterations).
 _GAUSS_NEWTON_ITERS = 5
+
+
+@dataclasses.dataclass(frozen=True)
+class Interior:
+    """Options of the banded interior point (static; hashable). For predictors that are
+    `jaxsafe.dynamics.AffinePredictor`s only.
+
+    Attributes:
+      max_iters: Newton iterations; None: 20, or 30 with action bounds (their 6H rows
+        start far inside; a binding bound took 23 iterations on the hard-setting case).
+      curvature: keep the Lagrangian curvature in the Newton matrix where it stays
+        positive definite (True), or take Gauss-Newton steps throughout (False).
+    """
+
+    name: ClassVar[str] = "interior"
+    banded: ClassVar[bool] = True
+    max_iters: int | None = None
+    curvature: bool = True
+
+    def resolved(self, has_bound: bool) -> Interior:
+        """These options with the defaults that depend on the problem filled in."""
+        if self.max_iters is not None:
+            return self
+        return dataclasses.replace(self, max_iters=30 if has_bound else 20)
+
+    def validate(self) -> None:
+        if self.max_iters is not None:
+            problem.check_positive_int("Interior.max_iters", self.max_iters)
 
 
 class _State(NamedTuple):
@@ -91,7 +125,8 @@ class _Chain(NamedTuple):
     pbar: jax.Array  # (3, H+1, *L) metres
     c: jax.Array  # (3, *L) metres per action unit per step
     cbar: jax.Array  # (*L)
-    omg: jax.Array  # (*L) 1 - gamma
+    wp: jax.Array  # (*L) the chain's weight on B_{j-1} (`barriers.chain_weights`)
+    wn: jax.Array  # (*L) its weight on B_j
     lo: jax.Array  # (3, H, *L) on delta
     hi: jax.Array
     centers: jax.Array  # (3, K, *L)
@@ -104,11 +139,9 @@ class _Chain(NamedTuple):
 
 
 def _steps(prob, predictor):
-    """c (3,): metres per action unit per step on each axis, from one jvp of the predictor
-    (exact for the single integrator with any per-axis affine normaliser)."""
-    tangent = jnp.zeros_like(prob.actions).at[0, :3].set(1.0)
-    _, dp = jax.jvp(lambda a: predictor(a, prob.p0), (prob.actions,), (tangent,))
-    return dp[1] - dp[0]
+    """c (3,): metres per action unit per step on each axis, as the predictor declares
+    (`jaxsafe.dynamics.AffinePredictor.step_gains`)."""
+    return jnp.asarray(predictor.step_gains(prob.actions), prob.actions.dtype)
 
 
 def _shift_down(x, axis=0):
@@ -197,7 +230,7 @@ def _barrier_derivatives(ch, st, positions, lanes):
 
 
 def _assemble_rows(ch, st, values, y):
-    cbf = (values[1:] - ch.omg * values[:-1])[: st.hc] / ch.cbar
+    cbf = (ch.wn * values[1:] + ch.wp * values[:-1])[: st.hc] / ch.cbar
     if not st.has_bound:
         return (cbf,)
     delta = _diff(y)
@@ -233,8 +266,8 @@ def _pad(st, v):
 
 
 def _chain_adjoint(ch, v):
-    """w_jk = v_jk - (1 - gamma) v_{j+1,k}: the coefficient of a[:, j] in J^T v."""
-    return v - ch.omg * _shift_up(v)
+    """w_jk = w_now v_jk + w_prev v_{j+1,k}: the coefficient of a[:, j] in J^T v."""
+    return ch.wn * v + ch.wp * _shift_up(v)
 
 
 def _jt_cbf(ch, st, a, v_cbf):
@@ -254,7 +287,7 @@ def _jt(ch, st, a, v):
 def _jv(ch, st, a, dy):
     """J dy, rows, for dy (3, H, *L)."""
     q = sum(a[i, 1:] * dy[i][:, None] for i in range(3))  # (H, K, *L): a[:, j] . dy_j
-    cbf = (q - ch.omg * _shift_down(q))[: st.hc]
+    cbf = (ch.wn * q + ch.wp * _shift_down(q))[: st.hc]
     if not st.has_bound:
         return (cbf,)
     dd = _diff(dy)
@@ -266,13 +299,13 @@ def _newton_blocks(ch, st, a, curv, sigma, lam):
     j-1; j = 0 unused) of T + J^T diag(sigma) J, and the lower triangles of the curvature
     blocks sum_k w_jk curv_jk: nested lists of (H, *L)."""
     sig = _pad(st, sigma[0])  # (H, K, *L)
-    weight = sig + ch.omg**2 * _shift_up(sig)
+    weight = ch.wn**2 * sig + ch.wp**2 * _shift_up(sig)
     a1 = a[:, 1:]  # a[:, j] at row j
     a0 = a[:, :-1]  # a[:, j-1] at row j
     wa1 = [weight * a1[i] for i in range(3)]
     sa1 = [sig * a1[i] for i in range(3)]
     diag = [[_ksum(wa1[i] * a1[j]) for j in range(i + 1)] for i in range(3)]
-    sub = [[-ch.omg * _ksum(sa1[i] * a0[j]) for j in range(3)] for i in range(3)]
+    sub = [[ch.wn * ch.wp * _ksum(sa1[i] * a0[j]) for j in range(3)] for i in range(3)]
     # The objective T kron I3, and the bound rows D^T diag(sigma_hi + sigma_lo) D.
     if st.has_bound:
         sb = 1.0 + sigma[1] + sigma[2]  # (3, H, *L)
@@ -478,11 +511,11 @@ def _tiling(num):
 def _cold_multipliers(ch, st, g, a, y):
     """The closed form for a single active row, lam_i = -(g_i - J_i y) / ||J_i||^2 (in
     delta), for the most violated CBF row i and zero elsewhere: (Hc, K, *L), action units.
-    In delta the row of point j (1-based) is a_j - (1 - gamma) a_{j-1} on delta_0..delta_{j-2}
-    and a_j on delta_{j-1}."""
+    In delta the row of point j (1-based) is w_now a_j + w_prev a_{j-1} on
+    delta_0..delta_{j-2} and w_now a_j on delta_{j-1}."""
     a1, a0 = a[:, 1:], a[:, :-1]
-    chained = sum((a1[i] - ch.omg * a0[i]) ** 2 for i in range(3))
-    own = sum(a1[i] ** 2 for i in range(3))
+    chained = sum((ch.wn * a1[i] + ch.wp * a0[i]) ** 2 for i in range(3))
+    own = sum((ch.wn * a1[i]) ** 2 for i in range(3))
     before = jnp.arange(st.h, dtype=g.dtype).reshape((st.h,) + (1,) * (a1.ndim - 2))
     norm2 = (before * chained + own)[: st.hc]
     lam = jnp.maximum(-(g - _jv(ch, st, a, y)[0]), 0.0) / jnp.maximum(
@@ -504,12 +537,11 @@ def _kernel(*args):
 
 def _solve_lanes(
     st,
-    kkt,
-    iterate,
     opts,
     pbar,
     c,
-    omg,
+    wp,
+    wn,
     lo,
     hi,
     centers,
@@ -528,11 +560,13 @@ def _solve_lanes(
     violation (metres; action units for the bounds) and the KKT residual (*L). All-zero
     multipliers lam0 ask for the cold start (`_cold_multipliers`).
     """
-    lanes = omg.shape
+    lanes = wp.shape
     dtype = pbar.dtype
     cbar = (c[0] + c[1] + c[2]) / 3.0
     warm = ~_lane_reduce(jnp.all, lam0 == 0, lanes)
-    ch = _Chain(pbar, c, cbar, omg, lo, hi, centers, radii, semi_axes, d_safe, tol, feas_tol, warm)
+    ch = _Chain(
+        pbar, c, cbar, wp, wn, lo, hi, centers, radii, semi_axes, d_safe, tol, feas_tol, warm
+    )
     num_rows = st.hc * st.k + (6 * st.h if st.has_bound else 0)
     # The floor trades the inactive rows' multipliers (about mu / s, dropped at the end, so
     # they bound the stationarity error) against the active rows' lam / s (about lam^2 / mu,
@@ -544,7 +578,7 @@ def _solve_lanes(
     def make_step(ch):
         """The iteration and the final measures on the chain `ch` (all lanes, or a
         gathered subset of them)."""
-        lanes = ch.omg.shape
+        lanes = ch.wp.shape
 
         def reduce(op, combine, rows):
             return _rows_reduce(op, combine, rows, lanes)
@@ -559,7 +593,7 @@ def _solve_lanes(
             viol = reduce(jnp.max, jnp.maximum, (jnp.maximum(-g[0] * ch.cbar, 0.0),))
             if st.has_bound:
                 viol = jnp.maximum(viol, reduce(jnp.max, jnp.maximum, _tmap(jnp.negative, g[1:])))
-            res = kkt(
+            res = problem.kkt_from(
                 _diff(y), lam_c / ch.cbar, g[0] * ch.cbar, jt_delta, ch.lo, ch.hi, lanes=lanes
             )
             return viol, res
@@ -653,8 +687,8 @@ def _solve_lanes(
         """Iterates until at most sizes[0] lanes run, then continues on those alone."""
         step = make_step(chain)[0]
         if not sizes:
-            return iterate(step, state, opts)
-        state = iterate(step, state, opts, max_live=sizes[0])
+            return problem.iterate(step, state, opts)
+        state = problem.iterate(step, state, opts, max_live=sizes[0])
         running = ~state.done & (state.k < opts.max_iters)
         idx = jnp.argsort(~running, stable=True)[: sizes[0]]
         part = staged(_take_lanes(chain, idx), _take_lanes(state, idx), sizes[1:])
@@ -702,28 +736,29 @@ def _lanes_last(fn):
     return batched_fn
 
 
-def solve(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg, *, box, kkt, iterate):
+def solve(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg):
     """The interior-point method behind `jaxsafe.correct(method="interior")`.
 
-    `box(prob) -> (lo, hi)`, `kkt(delta, lam, g, jt_lam, lo, hi, lanes=...)` and
-    `iterate(step, state, opts)` come from `jaxsafe.solvers` (one definition each of the
-    box, the convergence test and the early-stopping loop). Returns delta (H, 3), the CBF
-    multipliers (m,) for g in metres (zero off the active set), the iteration at which the
-    test first passed, and the violation and KKT residual at the answer. All-zero `lam0`
-    asks for the cold start.
+    Returns delta (H, 3), the CBF multipliers (m,) for g in metres (zero off the active
+    set), the iteration at which the test first passed, and the violation and KKT residual
+    at the answer. All-zero `lam0` asks for the cold start.
     """
     del reg
     dtype = delta0.dtype
-    lo, hi = box(prob)
+    lo, hi = problem.box(prob)
     k = prob.obstacles.centers.shape[0]
     h = delta0.shape[0]
     hc = h if opts.mode == "trajectory" else 1
     config = prob.config
-    st = _Static(h, k, hc, opts.has_bound, opts.curvature, config.distance, opts.diff == "unrolled")
+    st = _Static(
+        h, k, hc, opts.has_bound, opts.method.curvature, config.distance, opts.diff == "unrolled"
+    )
+    w_prev, w_now = barriers.chain_weights(jnp.asarray(config.gamma, dtype))
     arrays = (
         predictor(prob.actions, prob.p0).T,
         _steps(prob, predictor),
-        jnp.asarray(1.0 - config.gamma, dtype),
+        w_prev,
+        w_now,
         lo.T,
         hi.T,
         prob.obstacles.centers.T,
@@ -735,7 +770,7 @@ def solve(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg, *, box, kkt, 
         jnp.asarray(tol, dtype),
         jnp.asarray(feas_tol, dtype),
     )
-    run = functools.partial(_kernel, st, kkt, iterate, opts)
+    run = functools.partial(_kernel, st, opts)
     if opts.diff != "unrolled":
         run = _lanes_last(run)
     delta, lam, iterations, viol, res = run(*arrays)

@@ -1,0 +1,31 @@
+"""The minimum-norm correction of an action chunk (paper eq. 10), batched and differentiable.
+
+  problem    the shared problem: data, linearisation, box, KKT test, the loop every
+             algorithm's step runs in, statuses, fallbacks, the optimality conditions
+  sqp        sequential projection (dense; any predictor; the fallbacks' polish)
+  auglag     safeguarded augmented Lagrangian (dense; any predictor)
+  interior   primal-dual interior point on the banded problem of an `AffinePredictor`
+  api        `correct`: validation, the choice of method ("auto": by the predictor's
+             structure), sanitising, implicit differentiation, statuses
+
+Each algorithm has its typed options (`SQP`, `AugLag`, `Interior`), passed as `method=`;
+docs/solvers.md compares them and says why "auto" picks what it picks.
+"""
+
+from jaxsafe.solvers.api import DEFAULT_METHOD, METHODS, correct, resolve_method
+from jaxsafe.solvers.auglag import AugLag
+from jaxsafe.solvers.interior import Interior
+from jaxsafe.solvers.problem import Correction, Status
+from jaxsafe.solvers.sqp import SQP
+
+__all__ = [
+    "correct",
+    "Correction",
+    "Status",
+    "SQP",
+    "AugLag",
+    "Interior",
+    "resolve_method",
+    "METHODS",
+    "DEFAULT_METHOD",
+]

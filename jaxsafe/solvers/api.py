@@ -1,0 +1,432 @@
+"""`jaxsafe.correct`: the minimum-norm correction of one action chunk (paper eq. 10).
+
+The entry point validates the input eagerly, picks the algorithm (`method="auto"`: by the
+predictor's structure), sanitises non-finite input so that it cannot touch a batch's other
+chunks, runs the algorithm with its fallbacks inside implicit differentiation, and turns
+the outcome into a `Correction` with a `Status` per chunk (`jaxsafe.solvers.problem`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxsafe import _checks, barriers, geometry
+from jaxsafe.dynamics.protocol import AffinePredictor
+from jaxsafe.solvers import _implicit, auglag, interior, problem, sqp
+from jaxsafe.solvers.problem import Correction, Status
+
+__all__ = ["correct", "resolve_method", "METHODS", "DEFAULT_METHOD"]
+
+METHODS = ("auto", "sqp", "auglag", "interior")
+DEFAULT_METHOD = "auto"
+_OPTIONS = {"sqp": sqp.SQP, "auglag": auglag.AugLag, "interior": interior.Interior}
+_SOLVE = {"sqp": sqp.solve, "auglag": auglag.solve, "interior": interior.solve}
+_DIFFS = ("implicit", "unrolled")
+# Predictors without banded structure (MJX rollouts, learned models): docs/solvers.md
+# records the measurements behind the choice.
+_DENSE_DEFAULT = "auglag"
+
+
+def resolve_method(method, predictor):
+    """The options object `correct` runs for `method` and `predictor`.
+
+    Args:
+      method: "auto", "sqp", "auglag", "interior", or an options object (`SQP(...)`,
+        `AugLag(...)`, `Interior(...)`) used as given.
+      predictor: the predictor; "auto" picks the banded interior point for a
+        `jaxsafe.dynamics.AffinePredictor` and the augmented Lagrangian otherwise.
+    Returns:
+      `SQP`, `AugLag` or `Interior` options (defaults not yet resolved for bounds).
+    Raises:
+      ValueError: for an unknown method, or the interior point with a predictor that does
+        not declare the structure it needs.
+    """
+    if isinstance(method, str):
+        if method not in METHODS:
+            raise ValueError(
+                f"method must be one of {METHODS} or an options object; got {method!r}"
+            )
+        if method == "auto":
+            method = "interior" if isinstance(predictor, AffinePredictor) else _DENSE_DEFAULT
+        method = _OPTIONS[method]()
+    if not isinstance(method, tuple(_OPTIONS.values())):
+        raise ValueError(
+            "method must be one of "
+            f"{METHODS} or an options object (SQP, AugLag, Interior); got {type(method).__name__}"
+        )
+    if method.banded and not isinstance(predictor, AffinePredictor):
+        raise ValueError(
+            "method='interior' solves the banded problem of an integrator predictor and needs "
+            "a jaxsafe.dynamics.AffinePredictor (one with step_gains(actions), as "
+            f"jaxsafe.SingleIntegrator); got {type(predictor).__name__}. Use method='auto', "
+            "'sqp' or 'auglag' for other predictors."
+        )
+    method.validate()
+    return method
+
+
+def _tolerances(dtype, opts):
+    f64 = dtype == jnp.float64
+    tol = opts.tol if opts.tol is not None else (1e-7 if f64 else 1e-4)
+    feas = opts.feas_tol if opts.feas_tol is not None else (1e-7 if f64 else 1e-5)
+    reg_rel = 1e-13 if f64 else 1e-6
+    return tol, feas, reg_rel
+
+
+def _all_finite(tree) -> jax.Array:
+    leaves = [x for x in jax.tree_util.tree_leaves(tree) if _is_float_array(x)]
+    return jnp.all(jnp.asarray([jnp.all(jnp.isfinite(x)) for x in leaves] + [True]))
+
+
+def _is_float_array(x) -> bool:
+    return isinstance(x, (jax.Array, np.ndarray)) and jnp.issubdtype(x.dtype, jnp.inexact)
+
+
+def _sanitize(tree, fill=0.0):
+    return jax.tree_util.tree_map(
+        lambda x: jnp.where(jnp.isfinite(x), x, fill) if _is_float_array(x) else x, tree
+    )
+
+
+def _partition(predictor):
+    """Array leaves of the predictor (differentiable) and a function rebuilding it."""
+    leaves, treedef = jax.tree_util.tree_flatten(predictor)
+    is_arr = [isinstance(x, (jax.Array, np.ndarray)) for x in leaves]
+    dyn = [x for x, a in zip(leaves, is_arr, strict=True) if a]
+    static = [None if a else x for x, a in zip(leaves, is_arr, strict=True)]
+
+    def rebuild(dyn_leaves):
+        it = iter(dyn_leaves)
+        full = [next(it) if a else s for s, a in zip(static, is_arr, strict=True)]
+        return jax.tree_util.tree_unflatten(treedef, full)
+
+    return dyn, rebuild
+
+
+def _regulariser(jac, reg_rel):
+    """SQP's scale-aware regulariser: reg_rel times the largest ||J_i||^2."""
+    return jax.lax.stop_gradient(
+        reg_rel * jnp.maximum(jnp.max(jnp.sum(jac * jac, axis=1)), jnp.finfo(jac.dtype).tiny)
+    )
+
+
+def _measures(prob, predictor, mode, delta, lam):
+    """The violation and the KKT residual at (delta, lam), by a dense linearisation."""
+    lo, hi = problem.box(prob)
+    g, jac = problem.linearize(prob, predictor, mode, delta)
+    return problem.violation(g, delta, lo, hi), problem.kkt(delta, lam, g, jac, lo, hi)
+
+
+def _solve(opts, actions, p0, obstacles, config, predictor, init, bound):
+    # Full-precision matmuls: a GPU's default for float32 (TF32, 10-bit mantissa) leaves
+    # errors near 1e-3 relative in the linearisations, far above the KKT tolerances, and the
+    # test then fails on instances it passes on the CPU. No effect on CPUs.
+    with jax.default_matmul_precision("highest"):
+        return _solve_at_full_precision(
+            opts, actions, p0, obstacles, config, predictor, init, bound
+        )
+
+
+def _solve_at_full_precision(opts, actions, p0, obstacles, config, predictor, init, bound):
+    dtype = actions.dtype
+    h = actions.shape[0]
+    k = obstacles.centers.shape[0]
+    hc = h if opts.mode == "trajectory" else 1
+    tol, feas_tol, reg_rel = _tolerances(dtype, opts)
+    pred_leaves, rebuild = _partition(predictor)
+
+    warm = None if init is None else (init.delta, init.multipliers)
+    raw = (actions, p0, obstacles, config, pred_leaves, bound, warm)
+    finite = _all_finite(raw)
+    # Sanitise before solving so that a non-finite chunk computes on harmless numbers: its
+    # output is replaced below, and its gradient contributions are exact zeros, not NaN.
+    actions_s = _sanitize(actions)
+    p0_s = _sanitize(p0)
+    obstacles_s = geometry.Spheres(
+        _sanitize(obstacles.centers), _sanitize(obstacles.radii, fill=1.0)
+    )
+    config_s = jax.tree_util.tree_map(
+        lambda x, fill: jnp.where(jnp.isfinite(x), x, fill),
+        config,
+        barriers.SafetyConfig(
+            semi_axes=jnp.full_like(config.semi_axes, 0.1),
+            d_safe=jnp.zeros_like(config.d_safe),
+            gamma=jnp.ones_like(config.gamma),
+            distance=config.distance,
+        ),
+    )
+    pred_s = _sanitize(pred_leaves, fill=1.0)
+    bound_s = None if bound is None else _sanitize(bound, fill=1.0)
+    prob = problem.Problem(actions_s, p0_s, obstacles_s, config_s, pred_s, bound_s)
+
+    zeros = jnp.zeros((h, 3), dtype)
+    lo, hi = problem.box(prob)
+
+    if k == 0:
+        # Nothing to avoid: the bounds alone, whose min-norm answer is the projection.
+        delta = jnp.clip(zeros, lo, hi)
+        lam = jnp.zeros((hc, 0), dtype)
+        viol = problem.violation(jnp.zeros((0,), dtype), delta, lo, hi)
+        return _finish(
+            prob,
+            finite,
+            actions_s,
+            delta,
+            lam,
+            jnp.int32(0),
+            viol,
+            jnp.asarray(0.0, dtype),
+            jnp.asarray(True),
+            jnp.asarray(False),
+        )
+
+    predictor_s = rebuild(pred_s)
+    positions0 = predictor_s(actions_s, p0_s)
+    b0 = barriers.barrier_values(positions0[:1], obstacles_s, config_s)
+    start_unsafe = jnp.any(b0 < 0)
+
+    in_box = jnp.all(lo <= 0) & jnp.all(hi >= 0)
+    if init is None:
+        delta0 = jnp.clip(zeros, lo, hi)
+    else:
+        delta0 = jnp.clip(_sanitize(init.delta).astype(dtype), lo, hi)
+    banded = opts.method.banded
+    # The banded method starts itself (zero multipliers ask for its cold start) and needs
+    # no regulariser; the dense ones get one linearisation at the start, which serves the
+    # safety test, the cold multipliers and SQP's regulariser.
+    reg = jnp.zeros((), dtype)
+    if not banded:
+        g_start, jac0 = problem.linearize(prob, predictor_s, opts.mode, delta0)
+        reg = _regulariser(jac0, reg_rel)
+    if init is not None:
+        lam0 = jnp.maximum(_sanitize(init.multipliers).astype(dtype).reshape(-1), 0.0)
+    elif banded:
+        lam0 = jnp.zeros((hc * k,), dtype)
+    else:
+        lam0 = problem.cold_multipliers(g_start, jac0, delta0)
+    # A cold dense start has g(0) already (delta0 = 0 whenever the chunk is inside the box).
+    cold_dense = init is None and not banded
+    g_zero = g_start if cold_dense else problem.residuals(prob, predictor_s, opts.mode, zeros)
+    safe0 = (jnp.min(g_zero) >= 0) & in_box
+
+    solver = _SOLVE[opts.method.name]
+    polish_opts = opts._replace(
+        method=sqp.SQP().resolved(opts.has_bound), max_iters=sqp.SQP.max_iters, polish=False
+    )
+
+    def primary(p, pred, z0, reg):
+        out = solver(p, pred, opts, z0[0], z0[1], tol, feas_tol, reg)
+        if banded:
+            return out
+        return out + _measures(p, pred, opts.mode, out[0], out[1])
+
+    def polish(current, prob_args):
+        """SQP from the unconverged answer; then, if still infeasible, `restore`."""
+        delta, lam, iters, viol, kkt = current
+        p = problem.Problem(*prob_args)
+        pred = rebuild(p.predictor_leaves)
+        _, jac = problem.linearize(p, pred, opts.mode, delta)
+        d2, l2, it2 = sqp.solve(
+            p, pred, polish_opts, delta, lam, tol, feas_tol, _regulariser(jac, reg_rel)
+        )
+        v2, k2 = _measures(p, pred, opts.mode, d2, l2)
+        better = ((v2 <= feas_tol) & (k2 <= tol)) | ((v2 <= feas_tol) & (viol > feas_tol))
+        pick = lambda new, old: jnp.where(better, new, old)  # noqa: E731
+        delta, lam, viol, kkt = pick(d2, delta), pick(l2, lam), pick(v2, viol), pick(k2, kkt)
+        iters = iters + it2
+        d3, found = problem.restore(p, pred, opts.mode, delta, feas_tol)
+        use = found & (viol > feas_tol)
+        zero_lam = jnp.zeros_like(lam)
+        v3, k3 = _measures(p, pred, opts.mode, d3, zero_lam)
+        delta = jnp.where(use, d3, delta)
+        lam = jnp.where(use, zero_lam, lam)
+        return delta, lam, iters, jnp.where(use, v3, viol), jnp.where(use, k3, kkt)
+
+    fallback = problem.on_lanes(polish)
+
+    def run(z0, *args):
+        p = problem.Problem(*args[:-1])
+        pred = rebuild(p.predictor_leaves)
+        out = primary(p, pred, z0, args[-1])
+        if opts.polish and opts.diff != "unrolled":
+            ok = (out[3] <= feas_tol) & (out[4] <= tol)
+            out = fallback(~ok, tuple(out), tuple(args[:-1]))
+        return out[:2], out[2:]
+
+    args = tuple(prob) + (reg,)
+    z0 = (delta0, lam0)
+    if opts.diff == "implicit":
+        # Positional array pytrees only: jaxopt would trace keyword defaults.
+        opt_fun = lambda z, *a: problem.optimality(rebuild, opts.mode, reg_rel, z, a)  # noqa: E731
+        (delta, lam), aux = _implicit.custom_root(opt_fun)(
+            lambda z, *a: run(jax.lax.stop_gradient(z), *a)
+        )(z0, *args)
+    else:
+        (delta, lam), aux = run(z0, *args)
+
+    delta = jnp.where(safe0, zeros, delta)
+    lam = jnp.where(safe0, 0.0, lam)
+    iters = jnp.where(safe0, 0, aux[0])
+    # At delta = 0 (safe0) every row holds and the box contains 0.
+    viol = jnp.where(safe0, 0.0, aux[1])
+    kkt = jnp.where(safe0, 0.0, aux[2])
+    converged = safe0 | ((viol <= feas_tol) & (kkt <= tol))
+    return _finish(
+        prob,
+        finite,
+        actions_s,
+        delta,
+        lam.reshape(hc, k),
+        iters,
+        viol,
+        kkt,
+        converged,
+        start_unsafe,
+        feas_tol=feas_tol,
+    )
+
+
+def _finish(
+    prob,
+    finite,
+    actions_s,
+    delta,
+    lam,
+    iters,
+    viol,
+    kkt,
+    converged,
+    start_unsafe,
+    feas_tol=None,
+):
+    dtype = actions_s.dtype
+    feasible = viol <= (feas_tol if feas_tol is not None else 0.0)
+    status = jnp.where(converged, Status.SUCCESS, Status.MAX_ITERS)
+    status = jnp.where(feasible | converged, status, Status.INFEASIBLE)
+    status = jnp.where(start_unsafe, Status.START_UNSAFE, status)
+    status = jnp.where(finite, status, Status.NONFINITE_INPUT).astype(jnp.int32)
+    delta = jnp.where(finite, delta, 0.0).astype(dtype)
+    corrected = actions_s + problem.pad(delta, actions_s.shape[1])
+    return Correction(
+        actions=corrected,
+        delta=delta,
+        max_violation=jnp.where(finite, viol, jnp.inf).astype(dtype),
+        iterations=jnp.where(finite, iters, 0).astype(jnp.int32),
+        converged=finite & converged,
+        status=status,
+        multipliers=jnp.where(finite, lam, 0.0).astype(dtype),
+        kkt_residual=jnp.where(finite, kkt, 0.0).astype(dtype),
+    )
+
+
+def _validate(actions, p0, obstacles, config, predictor, mode, diff, action_bound, init):
+    if mode not in barriers._MODES:
+        raise ValueError(f"mode must be one of {barriers._MODES}; got {mode!r}")
+    if diff not in _DIFFS:
+        raise ValueError(f"diff must be one of {_DIFFS}; got {diff!r}")
+    if not hasattr(actions, "shape") or len(actions.shape) != 2 or actions.shape[1] < 3:
+        shape = getattr(actions, "shape", None)
+        raise ValueError(f"actions must have shape (H, d) with d >= 3; got shape {shape}")
+    if actions.shape[0] < 1:
+        raise ValueError(f"actions must have at least one row (H >= 1); got shape {actions.shape}")
+    if not jnp.issubdtype(actions.dtype, jnp.floating):
+        raise ValueError(f"actions must be a floating-point array; got dtype {actions.dtype}")
+    if not isinstance(obstacles, geometry.Spheres):
+        raise ValueError(f"obstacles must be jaxsafe.Spheres; got {type(obstacles).__name__}")
+    _checks.check_type("config", config, barriers.SafetyConfig, "jaxsafe.SafetyConfig")
+    from jaxsafe.dynamics import SingleIntegrator
+
+    if isinstance(predictor, SingleIntegrator) and _checks.is_concrete(p0):
+        _checks.check_shape("p0", p0, (3,))
+    _checks.check_finite_tree("p0", p0)
+    _checks.check_predictor_output(predictor, *actions.shape, actions.dtype, p0)
+    if action_bound is not None and _checks.is_concrete(action_bound):
+        arr = np.asarray(action_bound)
+        if arr.shape not in ((), (3,)):
+            raise ValueError(f"action_bound must be a scalar or shape (3,); got shape {arr.shape}")
+        _checks.check_range("action_bound", arr, low=0.0, low_inclusive=False)
+    if init is not None:
+        if not isinstance(init, Correction):
+            raise ValueError(f"init must be a Correction (or None); got {type(init).__name__}")
+        if tuple(init.delta.shape) != (actions.shape[0], 3):
+            raise ValueError(
+                f"init.delta must have shape ({actions.shape[0]}, 3); got {init.delta.shape}"
+            )
+
+
+def correct(
+    actions: jax.Array,
+    p0: Any,
+    obstacles: geometry.Spheres,
+    config: barriers.SafetyConfig,
+    predictor: Callable[[jax.Array, Any], jax.Array],
+    *,
+    mode: str = "trajectory",
+    method: Any = DEFAULT_METHOD,
+    max_iters: int | None = None,
+    init: Correction | None = None,
+    action_bound: Any = None,
+    diff: str = "implicit",
+    polish: bool = True,
+    tol: float | None = None,
+    feas_tol: float | None = None,
+) -> Correction:
+    """The minimum-norm correction of one action chunk (paper eq. 10).
+
+    Solves  min ||delta||^2  s.t.  B_j(a + delta) >= (1 - gamma) B_{j-1}(a + delta)  for
+    j = 1..H ("trajectory") or j = 1 ("single_step") and every obstacle, and optionally
+    |a[:, :3] + delta| <= action_bound. Works under jit, vmap, scan and grad; batch by vmap.
+
+    Args:
+      actions: (H, d) chunk, d >= 3, in the predictor's input units.
+      p0: the predictor's state ((3,) end-effector position, metres, for SingleIntegrator).
+      obstacles: K spheres; K = 0 returns the chunk unchanged (up to the action bounds).
+      config: safety parameters; gamma, d_safe, semi_axes are differentiable.
+      predictor: `(actions (H, d), p0) -> (H+1, 3)` positions, metres, differentiable by jax.
+      mode: "trajectory" (paper) or "single_step". Static.
+      method: "auto" (default: the banded interior point for a
+        `jaxsafe.dynamics.AffinePredictor`, such as `SingleIntegrator`; the augmented
+        Lagrangian otherwise), "sqp", "auglag", "interior", or an options object
+        (`jaxsafe.solvers.SQP(...)`, `AugLag(...)`, `Interior(...)`). Static. See
+        docs/solvers.md for how they compare.
+      max_iters: the method's iteration budget (static), overriding its options' default.
+      init: a previous `Correction` (delta and multipliers) to warm-start from, e.g. the
+        previous Euler step's. Same H, K and mode.
+      action_bound: () or (3,) > 0: |a[:, :3] + delta| <= action_bound, action units.
+      diff: "implicit" (KKT implicit function theorem, reverse mode) or "unrolled".
+      polish: run the fallbacks (`jaxsafe.solvers.problem`) on chunks the method leaves
+        unconverged: SQP from its answer, then, if still infeasible, the chunk scaled
+        towards zero motion. Only with diff="implicit"; static.
+      tol: KKT tolerance for `converged` (1e-7 float64, 1e-4 float32 by default).
+      feas_tol: feasibility tolerance, metres (1e-7 float64, 1e-5 float32 by default).
+    Returns:
+      A `Correction`; see its docstring and `Status` (each code has a `message`).
+    Raises:
+      ValueError: for malformed concrete input (checked eagerly; traced values pass).
+    """
+    _validate(actions, p0, obstacles, config, predictor, mode, diff, action_bound, init)
+    options = resolve_method(method, predictor)
+    if max_iters is not None:
+        problem.check_positive_int("max_iters", max_iters)
+        options = dataclasses.replace(options, max_iters=int(max_iters))
+    options = options.resolved(action_bound is not None)
+    opts = problem.Settings(
+        mode=mode,
+        method=options,
+        max_iters=int(options.max_iters),
+        diff=diff,
+        has_bound=action_bound is not None,
+        polish=bool(polish),
+        tol=tol,
+        feas_tol=feas_tol,
+    )
+    bound = None
+    if action_bound is not None:
+        bound = jnp.asarray(action_bound, actions.dtype)
+    return _solve(opts, actions, p0, obstacles, config, predictor, init, bound)
