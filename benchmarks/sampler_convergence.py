@@ -231,7 +231,7 @@ def iteration_histogram(solver, scenes, dtype, batch, seed):
         "p90": float(np.percentile(iters, 90)),
         "p99": float(np.percentile(iters, 99)),
         "max": int(np.max(iters)),
-        "counts": {int(v): int(c) for v, c in zip(*np.unique(iters, return_counts=True))},
+        "counts": {int(v): int(c) for v, c in np.stack(np.unique(iters, return_counts=True), 1)},
     }
 
 
