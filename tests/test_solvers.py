@@ -453,3 +453,39 @@ def test_validation_names_the_argument():
         call.update({k: v for k, v in change.items() if k in call})
         with pytest.raises(ValueError, match=name):
             jaxsafe.correct(**call, **options)
+
+
+@pytest.mark.parametrize("method", ["sqp", "auglag", "interior"])
+def test_every_solver_follows_the_one_chain_definition(x64, method, monkeypatch):
+    # barriers.chain_weights is the chain's one definition. Replace it by a stricter rate,
+    # B_j >= (1 - gamma / 2) B_{j-1}: every solver must then solve exactly the problem that
+    # eq. 9 poses at gamma / 2 (0.9 / 2 is exact in binary, so the weights are the same
+    # numbers and the answers agree to rounding), and not the problem at gamma.
+    from jaxsafe import barriers
+
+    instances = _same_k(4, 2)
+    b = _batch(instances, jnp.float64)
+    predictor = jaxsafe.SingleIntegrator(**PREDICTOR_ARGS)
+
+    def solve(gamma):
+        config = jaxsafe.SafetyConfig(
+            semi_axes=jnp.asarray(ref.SEMI_AXES), d_safe=jnp.asarray(0.01), gamma=gamma
+        )
+
+        def one(a, p, c, r):
+            return jaxsafe.correct(a, p, jaxsafe.Spheres(c, r), config, predictor, method=method)
+
+        return jax.jit(jax.vmap(one))(b["actions"], b["p0"], b["centers"], b["radii"])
+
+    at_half = solve(jnp.asarray(0.45))
+    at_full = solve(jnp.asarray(0.9))
+    original = barriers.chain_weights
+    monkeypatch.setattr(barriers, "chain_weights", lambda g: original(g / 2.0))
+    patched = solve(jnp.asarray(0.9))
+    np.testing.assert_allclose(patched.delta, at_half.delta, atol=1e-9, rtol=0)
+    assert np.asarray(patched.status).tolist() == np.asarray(at_half.status).tolist()
+    # The stricter chain asks for more: the two problems' answers differ.
+    assert float(np.max(np.abs(np.asarray(at_full.delta) - np.asarray(at_half.delta)))) > 1e-3
+    for i, inst in enumerate(instances):
+        delta = np.asarray(patched.delta[i]).reshape(-1)
+        assert ref.violation_np(delta, inst, 0.45, 0.01) <= 1e-6

@@ -31,6 +31,11 @@ _DIFFS = ("implicit", "unrolled")
 # Predictors without banded structure (MJX rollouts, learned models): docs/solvers.md
 # records the measurements behind the choice.
 _DENSE_DEFAULT = "auglag"
+# The fallbacks' SQP, warm-started from an unconverged answer: on the random scenes of
+# benchmarks/sampler_convergence.py the chunks the interior point leaves unconverged are the
+# hard ones (a farther local optimum, long chains of active rows), which took SQP up to 40
+# iterations from there; it runs on those chunks alone.
+_POLISH = sqp.SQP(max_iters=60)
 
 
 def resolve_method(method, predictor):
@@ -217,7 +222,7 @@ def _solve_at_full_precision(opts, actions, p0, obstacles, config, predictor, in
 
     solver = _SOLVE[opts.method.name]
     polish_opts = opts._replace(
-        method=sqp.SQP().resolved(opts.has_bound), max_iters=sqp.SQP.max_iters, polish=False
+        method=_POLISH.resolved(opts.has_bound), max_iters=_POLISH.max_iters, polish=False
     )
 
     def primary(p, pred, z0, reg):
