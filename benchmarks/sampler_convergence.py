@@ -90,14 +90,14 @@ def _field(x, tau, target):
     return (x - target) / tau
 
 
-def build(method, solver, dtype, max_iters=None):
+def build(method, solver, dtype, max_iters=None, polish=True):
     import jax
     import jax.numpy as jnp
 
     import jaxsafe
 
     predictor = jaxsafe.SingleIntegrator()
-    options = {"method": solver}
+    options = {"method": solver, "polish": polish}
     if max_iters is not None:
         options["max_iters"] = max_iters
 
@@ -131,10 +131,10 @@ def _share(mask, of):
     return float(np.sum(mask & of)) / max(int(np.sum(of)), 1)
 
 
-def measure(method, solver, scenes, dtype, batch, seed, max_iters=None):
+def measure(method, solver, scenes, dtype, batch, seed, max_iters=None, polish=True):
     import jax
 
-    run = build(method, solver, dtype, max_iters)
+    run = build(method, solver, dtype, max_iters, polish)
     n = scenes[0].shape[0]
     keys = jax.random.split(jax.random.key(seed), n)
     status, viol = [], []
@@ -151,6 +151,7 @@ def measure(method, solver, scenes, dtype, batch, seed, max_iters=None):
         "method": method,
         "solver": solver,
         "max_iters": max_iters,
+        "polish": polish,
         "draws": int(n),
         "seconds": seconds,
         "max_violation_m": float(np.max(viol)),
@@ -186,7 +187,9 @@ def measure(method, solver, scenes, dtype, batch, seed, max_iters=None):
 
 def iteration_histogram(solver, scenes, dtype, batch, seed):
     """Iterations of the executed correction, recomputed with `jaxsafe.correct` on the
-    chunk the last Euler step hands it (the "trajectory" schedule's last input)."""
+    chunk the last Euler step hands it (the "trajectory" schedule's last input): their
+    distribution, and how many went past the method's budget into the fallbacks' SQP
+    (`polished`; their count includes the SQP iterations)."""
     import jax
     import jax.numpy as jnp
 
@@ -224,9 +227,12 @@ def iteration_histogram(solver, scenes, dtype, batch, seed):
     for i in range(0, n, batch):
         sl = slice(i, i + batch)
         out = fn(keys[sl], *[jnp.asarray(s[sl], dtype) for s in scenes[:6]])
-        iters.append(np.asarray(out[0])[np.asarray(out[1]) == 0])
+        iters.append(np.asarray(out[0]))
     iters = np.concatenate(iters)
+    budget = jaxsafe.solvers.resolve_method(solver, predictor).resolved(False).max_iters
     return {
+        "budget": int(budget),
+        "polished": int(np.sum(iters > budget)),
         "median": float(np.median(iters)),
         "p90": float(np.percentile(iters, 90)),
         "p99": float(np.percentile(iters, 99)),
@@ -266,6 +272,9 @@ def main(argv=None):
     parser.add_argument("--seed", type=int, default=20261217)
     parser.add_argument("--tag", default="cpu")
     parser.add_argument("--no-extras", action="store_true", help="skip iterations and jumps")
+    parser.add_argument(
+        "--no-polish", action="store_true", help="also measure without the fallbacks"
+    )
     args = parser.parse_args(argv)
 
     import jax
@@ -275,18 +284,22 @@ def main(argv=None):
     dtype = np.dtype(args.dtype)
     scenes = make_scenes(args.draws, args.seed, args.gamma, args.d_safe)
     rows = []
-    for solver in args.solvers:
+    variants = [(s, True) for s in args.solvers]
+    if args.no_polish:
+        variants += [(s, False) for s in args.solvers]
+    for solver, polish in variants:
         for method in args.methods:
             row, run, keys = measure(
-                method, solver, scenes, dtype, args.batch, args.seed, args.max_iters
+                method, solver, scenes, dtype, args.batch, args.seed, args.max_iters, polish
             )
-            if not args.no_extras and method == "trajectory":
+            if not args.no_extras and method == "trajectory" and polish:
                 row["gamma_jump_per_1e-4"] = gamma_jumps(run, scenes, keys, dtype)
                 row["iterations"] = iteration_histogram(
                     solver, scenes, dtype, args.batch, args.seed
                 )
             print(
-                f"{method:>20s} {solver:>8s}: SUCCESS {row['SUCCESS']:.4f}  MAX_ITERS "
+                f"{method:>20s} {solver:>8s} polish={polish!s:5s}: "
+                f"SUCCESS {row['SUCCESS']:.4f}  MAX_ITERS "
                 f"{row['MAX_ITERS']:.4f}  INFEASIBLE {row['INFEASIBLE']:.4f}  "
                 f"({row['seconds']:.1f} s)",
                 flush=True,
@@ -298,16 +311,17 @@ def main(argv=None):
         "gamma in [0.2, 1], d_safe in [0, 0.05] m, K = 1-4, H = 10, N = 10 "
         "(benchmarks/sampler_convergence.py).",
         "",
-        "| method | solver | SUCCESS | MAX_ITERS | INFEASIBLE | iterations median / p99 / max "
-        "| max change per 1e-4 gamma |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
+        "| method | solver | fallbacks | SUCCESS | MAX_ITERS | INFEASIBLE "
+        "| iterations median / p99 / max | max change per 1e-4 gamma |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in rows:
         it = r.get("iterations")
         its = f"{it['median']:.0f} / {it['p99']:.0f} / {it['max']}" if it else "-"
         jump = r.get("gamma_jump_per_1e-4")
         lines.append(
-            f"| {r['method']} | {r['solver']} | {100 * r['SUCCESS']:.2f} % "
+            f"| {r['method']} | {r['solver']} | {'on' if r['polish'] else 'off'} "
+            f"| {100 * r['SUCCESS']:.2f} % "
             f"| {100 * r['MAX_ITERS']:.2f} % | {100 * r['INFEASIBLE']:.2f} % | {its} "
             f"| {'-' if jump is None else f'{jump:.2e}'} |"
         )

@@ -338,6 +338,16 @@ def _chol3_inv(m):
     return [[i00], [i10, i11], [i20, i21, i22]]
 
 
+# On accelerators the block recursions run unrolled: a rolled scan over the H blocks is H
+# small kernels per factorisation and solve, and their launches, not their arithmetic, set
+# the time there (docs/solvers.md). On the CPU the rolled loop keeps the code small.
+UNROLL_ON_ACCELERATORS = True
+
+
+def _unrolled_blocks():
+    return UNROLL_ON_ACCELERATORS and jax.default_backend() != "cpu"
+
+
 def _block_cholesky(diag, sub):
     """Block Cholesky of the symmetric block-tridiagonal matrix with diagonal blocks diag
     and sub-diagonal blocks sub (row j, column j-1): per block j the inverse diagonal factor
@@ -361,7 +371,7 @@ def _block_cholesky(diag, sub):
     sub = [[x.at[0].set(0.0) for x in row] for row in sub]
     zero = jnp.zeros_like(diag[0][0][0])
     init = [[zero] * (p + 1) for p in range(3)]
-    _, (linv, bs) = jax.lax.scan(stage, init, (diag, sub))
+    _, (linv, bs) = jax.lax.scan(stage, init, (diag, sub), unroll=_unrolled_blocks())
     return linv, bs
 
 
@@ -376,7 +386,9 @@ def _block_solve(factors, rhs):
         return z, z
 
     zero = jnp.zeros_like(rhs[0, 0])
-    _, z = jax.lax.scan(forward, [zero] * 3, (linv, bs, [rhs[i] for i in range(3)]))
+    _, z = jax.lax.scan(
+        forward, [zero] * 3, (linv, bs, [rhs[i] for i in range(3)]), unroll=_unrolled_blocks()
+    )
     b_next = [[_shift_up(x) for x in row] for row in bs]
 
     def backward(x_next, xs):
@@ -385,7 +397,9 @@ def _block_solve(factors, rhs):
         x = [sum(li[q][p] * t[q] for q in range(p, 3)) for p in range(3)]
         return x, x
 
-    _, x = jax.lax.scan(backward, [zero] * 3, (linv, b_next, z), reverse=True)
+    _, x = jax.lax.scan(
+        backward, [zero] * 3, (linv, b_next, z), reverse=True, unroll=_unrolled_blocks()
+    )
     return jnp.stack(x)
 
 
