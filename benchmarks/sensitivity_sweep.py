@@ -32,7 +32,7 @@ jaxsafe.configure_cpu()  # XLA's CPU flags, before JAX starts (docs/cpu.md)
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxsafe import sensitivity as se  # noqa: E402
+from jaxsafe.bench import sensitivity as se  # noqa: E402
 
 PAPER = (0.9, 0.01)
 

@@ -54,9 +54,10 @@ def _barrier_example() -> None:
 def _demo(args) -> None:
     import jax
 
-    from jaxsafe.scenes import point_robot as pr
+    from jaxsafe.bench import demo as pr
+    from jaxsafe.scenes.point_robot import PointRobotScene
 
-    scene = pr.PointRobotScene()
+    scene = PointRobotScene()
     key = jax.random.key(args.seed)
     results, rows = {}, []
     print(
@@ -99,7 +100,7 @@ def _sensitivity(args) -> None:
     import jax
     import numpy as np
 
-    from jaxsafe import sensitivity as se
+    from jaxsafe.bench import sensitivity as se
 
     result = se.sweep(
         jax.random.key(args.seed),
@@ -150,12 +151,13 @@ def _train(args) -> None:
 
     if args.one_core:
         print(_serial_cpu(), flush=True)
+    from jaxsafe.bench import train as training
     from jaxsafe.policies import trained
 
     config = trained.TrainConfig()
     overrides = {"episodes_per_task": args.episodes, "steps": args.steps}
     config = dataclasses.replace(config, **{k: v for k, v in overrides.items() if v is not None})
-    _, meta = trained.train(seed=args.seed, config=config, out=args.out)
+    _, meta = training.train(seed=args.seed, config=config, out=args.out)
     d = meta["data"]
     print(
         f"{d['successful_episodes']}/{d['episodes']} expert episodes kept, {d['samples']} samples "

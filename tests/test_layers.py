@@ -1,17 +1,208 @@
-"""The package's shape: importing it changes nothing in the process.
+"""The package's shape: its layers, its import graph, and no side effects on import.
+
+Layers (docs: /DESIGN.md's "Layers"), each importing only those below it:
+  0 core         jaxsafe, geometry, barriers, dynamics, solvers, sampler, private helpers
+  1 policies     jaxsafe.policies
+  2 scenes       jaxsafe.scenes (may use policies' protocol only)
+  3 experiments  jaxsafe.bench, and jaxsafe.sensitivity (its old name)
+  4 cli          jaxsafe.cli
+The contract test walks the AST of every module and checks every import statement, at
+module level and inside functions. Names that moved keep working through PEP 562
+`__getattr__` tables (importlib, resolved on first use): those are no import statements;
+`test_moved_names_resolve` checks each resolves to the object at its new home, and the
+subprocess tests check that importing a layer loads nothing above it.
 
 The subprocess tests import jaxsafe's modules in a fresh interpreter and compare the
 environment and the CPU affinity before and after (third-party imports first, so that only
 jaxsafe's own effects are measured).
 """
 
+import ast
+import importlib
 import json
 import os
+import pathlib
 import subprocess
 import sys
 import textwrap
 
 import pytest
+
+PACKAGE = pathlib.Path(__file__).resolve().parent.parent / "jaxsafe"
+LAYER_NAMES = ("core", "policies", "scenes", "experiments", "cli")
+
+
+def _layer(module: str) -> int:
+    if module == "jaxsafe.cli":
+        return 4
+    if module == "jaxsafe.sensitivity" or module.startswith("jaxsafe.bench"):
+        return 3
+    if module.startswith("jaxsafe.scenes"):
+        return 2
+    if module.startswith("jaxsafe.policies"):
+        return 1
+    return 0
+
+
+def _modules() -> dict[str, pathlib.Path]:
+    out = {}
+    for path in sorted(PACKAGE.rglob("*.py")):
+        parts = list(path.relative_to(PACKAGE.parent).with_suffix("").parts)
+        if parts[-1] == "__init__":
+            parts = parts[:-1]
+        out[".".join(parts)] = path
+    return out
+
+
+def _imports(module: str, path: pathlib.Path, known: set[str]):
+    """(target module, line) of every import statement in the module, at any depth."""
+    tree = ast.parse(path.read_text(), str(path))
+    package = module if path.name == "__init__.py" else module.rsplit(".", 1)[0]
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                yield alias.name, node.lineno
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                anchor = package.split(".")
+                anchor = anchor[: len(anchor) - (node.level - 1)]
+                base = ".".join(anchor + ([base] if base else []))
+            for alias in node.names:
+                sub = f"{base}.{alias.name}"
+                yield (sub if sub in known else base), node.lineno
+
+
+def test_no_layer_imports_a_layer_above_it():
+    modules = _modules()
+    known = set(modules)
+    assert {"jaxsafe.bench.episodes", "jaxsafe.scenes.tabletop.env", "jaxsafe.cli"} <= known
+    bad = []
+    for module, path in modules.items():
+        for target, line in _imports(module, path, known):
+            if target != "jaxsafe" and not target.startswith("jaxsafe."):
+                continue
+            own, theirs = _layer(module), _layer(target)
+            scenes_using_policies = own == 2 and theirs == 1
+            if theirs > own or (
+                scenes_using_policies and not target.startswith("jaxsafe.policies.protocol")
+            ):
+                bad.append(
+                    f"{path.relative_to(PACKAGE.parent)}:{line} {module} "
+                    f"({LAYER_NAMES[own]}) imports {target} ({LAYER_NAMES[theirs]})"
+                )
+    assert not bad, "\n".join(bad)
+
+
+def test_no_import_cycles():
+    """Imports between jaxsafe's modules (module level and inside functions) form no cycle."""
+    modules = _modules()
+    known = set(modules)
+    graph = {
+        m: sorted({t for t, _ in _imports(m, p, known) if t in known} - {m})
+        for m, p in modules.items()
+    }
+    state: dict[str, int] = {}  # 1 on the stack, 2 done
+    cycles = []
+
+    def visit(m, stack):
+        state[m] = 1
+        for t in graph[m]:
+            if state.get(t) == 1:
+                cycles.append(" -> ".join(stack[stack.index(t) :] + [t]))
+            elif t not in state:
+                visit(t, stack + [t])
+        state[m] = 2
+
+    for m in graph:
+        if m not in state:
+            visit(m, [m])
+    assert not cycles, "\n".join(cycles)
+
+
+# (module, name, where it lives now): the aliases kept for names users call.
+_MOVED = [
+    *[
+        ("jaxsafe.policies", n, "jaxsafe.scenes.tabletop.observation")
+        for n in ("observation", "task_index")
+    ],
+    *[
+        ("jaxsafe.policies.trained", n, "jaxsafe.scenes.tabletop.observation")
+        for n in ("TASKS", "observation", "task_index")
+    ],
+    *[
+        ("jaxsafe.policies.trained", n, "jaxsafe.bench.train")
+        for n in ("Dataset", "collect", "episodes_to_dataset", "fit", "train", "rollout")
+    ],
+    *[
+        ("jaxsafe.scenes.point_robot", n, "jaxsafe.bench.demo")
+        for n in (
+            "DEMO_SOLVER_OPTIONS",
+            "point_robot_policy",
+            "Episodes",
+            "run_episodes",
+            "summarize",
+            "plot_paths",
+        )
+    ],
+    *[("jaxsafe.scenes", n, "jaxsafe.scenes.tabletop.env") for n in ("State", "Tabletop")],
+    ("jaxsafe.scenes", "TaskSpec", "jaxsafe.scenes.tabletop.mjcf"),
+    *[("jaxsafe.scenes.tabletop", n, "jaxsafe.scenes.tabletop.env") for n in ("N_OBJ", "goal_xy")],
+]
+_MOVED_MODULES = [
+    ("jaxsafe.scenes", "controller", "jaxsafe.scenes.tabletop.controller"),
+    ("jaxsafe.scenes", "experts", "jaxsafe.scenes.tabletop.experts"),
+    ("jaxsafe.scenes", "panda", "jaxsafe.scenes.tabletop.panda"),
+    ("jaxsafe.scenes", "suites", "jaxsafe.scenes.tabletop.suites"),
+    ("jaxsafe.scenes", "tabletop", "jaxsafe.scenes.tabletop"),
+    ("jaxsafe.scenes", "pool", "jaxsafe.bench.pool"),
+]
+
+
+def test_moved_names_resolve():
+    for module, name, home in _MOVED:
+        got = getattr(importlib.import_module(module), name)
+        assert got is getattr(importlib.import_module(home), name), (module, name)
+    for module, name, home in _MOVED_MODULES:
+        assert getattr(importlib.import_module(module), name) is importlib.import_module(home)
+
+
+def test_policy_network_reads_the_scene_observation():
+    from jaxsafe.policies import trained
+    from jaxsafe.scenes.tabletop import observation
+
+    assert trained.OBS_DIM == observation.OBS_DIM
+
+
+_LOADED = textwrap.dedent(
+    """
+    import importlib, json, sys
+    importlib.import_module(sys.argv[1])
+    print(json.dumps(sorted(m for m in sys.modules if m.startswith("jaxsafe"))))
+    """
+)
+
+
+@pytest.mark.parametrize(
+    "module, forbidden",
+    [
+        ("jaxsafe", ("jaxsafe.policies", "jaxsafe.scenes", "jaxsafe.bench", "jaxsafe.cli")),
+        ("jaxsafe.policies", ("jaxsafe.scenes", "jaxsafe.bench", "jaxsafe.cli")),
+        # The scenes registry loads neither the experiments nor, until asked, MJX's tabletop.
+        ("jaxsafe.scenes", ("jaxsafe.bench", "jaxsafe.cli", "jaxsafe.scenes.tabletop.env")),
+        ("jaxsafe.scenes.tabletop.env", ("jaxsafe.bench", "jaxsafe.cli")),
+        ("jaxsafe.dynamics.mjx", ("jaxsafe.policies", "jaxsafe.scenes", "jaxsafe.bench")),
+    ],
+)
+def test_importing_a_layer_loads_nothing_above_it(module, forbidden):
+    out = subprocess.run(
+        [sys.executable, "-c", _LOADED, module], capture_output=True, text=True, timeout=300
+    )
+    assert out.returncode == 0, out.stderr
+    loaded = json.loads(out.stdout.strip().splitlines()[-1])
+    above = [m for m in loaded if any(m == f or m.startswith(f + ".") for f in forbidden)]
+    assert not above, above
+
 
 _NO_SIDE_EFFECTS = textwrap.dedent(
     """

@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxsafe.bench import demo
 from jaxsafe.scenes import point_robot as pr
 
 
@@ -48,8 +49,10 @@ def test_paper_claim_over_100_episodes():
     scene = pr.PointRobotScene()
     key = jax.random.key(0)
     out = {
-        m: pr.summarize(
-            pr.run_episodes(key, scene, m, num_episodes=100, solver_options=pr.DEMO_SOLVER_OPTIONS)
+        m: demo.summarize(
+            demo.run_episodes(
+                key, scene, m, num_episodes=100, solver_options=demo.DEMO_SOLVER_OPTIONS
+            )
         )
         for m in ("none", "single_step", "trajectory")
     }

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsafe.scenes import pool
+from jaxsafe.bench import pool
 
 
 class _State(NamedTuple):

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 import jaxsafe.scenes as scenes
-from jaxsafe.scenes import experts, suites
 from jaxsafe.scenes import tabletop as tt
+from jaxsafe.scenes.tabletop import experts, suites
 
 pytestmark = pytest.mark.slow
 

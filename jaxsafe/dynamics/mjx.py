@@ -1,30 +1,31 @@
-"""The MJX predictor: roll the Panda's controller forward in MJX for an action chunk.
+"""The MJX predictor: roll a kinematic arm forward in MJX for an action chunk.
 
 Notation (single sample; batch with `jax.vmap`):
-  actions  (H, d)  action chunk, d >= 7, in the normaliser's input units; after
-                   un-normalising, the first 7 dims are the scene's normalised actions
-  state    a `jaxsafe.scenes.State` (the MJX data plus the controller's targets), or an
-                   `mjx.Data` with kinematics and com_pos current (targets = current pose)
-  L        number of arm collision capsules (10: links 1-7, hand, two fingers)
+  actions  (H, d)  action chunk in the normaliser's input units; after un-normalising, the
+                   first `controller.action_dim` dims are the arm controller's actions
+  state    the scene's state: an `mjx.Data` with kinematics and com_pos current, or whatever
+                   the controller splits into (data, controller carry), e.g. the tabletop's
+                   `State` (the data plus the controller's targets)
+  L        number of arm collision capsules (geoms: `arm_geoms`)
 
-The arm is driven kinematically (see `jaxsafe.scenes.controller`), so its trajectory is
-a function of its joints, the controller's targets and the actions only: obstacles and
-objects cannot change it. The predictor therefore rolls out exactly the executed arm
-update (`ik_step` then kinematics) without contacts or the constraint solver, which makes
-it cheap and smooth to differentiate, and its end-effector positions equal the executed
-rollout's (tests/test_mjx_predictor.py checks this against `env.step`).
-
-In free motion, away from joint limits and the workspace box, it agrees with
-`jaxsafe.SingleIntegrator()` (0.01 m per unit per step) to within the controller's
-tracking error: <= 1e-3 m over a 10-step chunk at full speed (measured ~1e-4 m; the
-bound is the test's, see there for the arithmetic).
+`MJXPredictor` knows no scene. A scene hands it its MJX model's array leaves, the static
+indices its controller reads (with `tcp_site`, the site whose positions are predicted), the
+capsule geom ids, and a `KinematicArm`: the controller step that maps (data, carry,
+action) to new joint positions, and how to build the model from the leaves. Each step is
+that controller update followed by forward kinematics, without contacts or the constraint
+solver: exact for an arm driven kinematically (obstacles and objects cannot change its
+trajectory), cheap and smooth to differentiate. The tabletop's `Tabletop.predictor()`
+builds one whose end-effector positions equal the executed rollout's
+(tests/test_mjx_predictor.py checks this against `env.step`); in free motion it agrees
+with `jaxsafe.SingleIntegrator()` (0.01 m per unit per step) to within the controller's
+tracking error (<= 1e-3 m over a 10-step chunk at full speed; see that test).
 
 MJX on the CPU wants XLA's fast-math flags: call `jaxsafe.configure_cpu()` before any JAX
 computation (importing this module changes nothing).
 """
 
 import dataclasses
-from typing import Any
+from typing import Any, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -32,10 +33,8 @@ from mujoco import mjx
 
 from jaxsafe.barriers import ArmTrajectory
 from jaxsafe.dynamics.normalize import IdentityNormalizer
-from jaxsafe.scenes import controller as ctl
-from jaxsafe.scenes import tabletop
 
-__all__ = ["MJXPredictor", "link_capsules"]
+__all__ = ["MJXPredictor", "KinematicArm", "kinematics", "link_capsules"]
 
 
 def link_capsules(d: mjx.Data, geoms: tuple[int, ...], geom_size: jax.Array):
@@ -51,37 +50,62 @@ def link_capsules(d: mjx.Data, geoms: tuple[int, ...], geom_size: jax.Array):
     return centre - half * axis, centre + half * axis, geom_size[g, 0]
 
 
-@dataclasses.dataclass(frozen=True, eq=False)  # hash by identity: usable as jax.jit(pred)
-class MJXPredictor:
-    """Callable `(actions (H, d), state) -> (H+1, 3)` TCP positions, or an `ArmTrajectory`.
+def kinematics(m: mjx.Model, d: mjx.Data) -> mjx.Data:
+    """Forward kinematics with `com_pos` (site and geom poses, cdof, subtree com)."""
+    return mjx.com_pos(m, mjx.kinematics(m, d))
+
+
+class KinematicArm(Protocol):
+    """What `MJXPredictor` needs from a scene's arm controller (static: hashable).
 
     Attributes:
-      model_arrays: the scenario's `Tabletop.model_arrays` (array leaves).
-      index: the arm's `ArmIndex` (static). controller: the `ControllerConfig` (static).
-      arm_geoms: geom ids of the L capsules (static).
-      normalizer: maps the chunk to the scene's normalised [-1, 1] actions first.
-      links: return an `ArmTrajectory` (TCP and capsules) instead of TCP positions.
+      action_dim: the controller's action size (the chunk's first action_dim dims).
+    Methods (pure, traced):
+      model(arrays) -> mjx.Model: the scene's MJX model from its array leaves.
+      start(m, index, state) -> (mjx.Data, carry): the data and the controller's carry
+        (e.g. its targets) of a scene state, or of a bare `mjx.Data`.
+      step(m, d, index, carry, action) -> (qpos (nq,), carry): one control step.
+      finish(state, d, carry) -> the scene state with the new data and carry (`advance`).
+    """
 
-    Build it from a scene with `MJXPredictor.from_env(env)`.
+    action_dim: int
+
+    def model(self, arrays: dict) -> mjx.Model: ...
+
+    def start(self, m: mjx.Model, index: Any, state: Any) -> tuple[mjx.Data, Any]: ...
+
+    def step(
+        self, m: mjx.Model, d: mjx.Data, index: Any, carry: Any, action: jax.Array
+    ) -> tuple[jax.Array, Any]: ...
+
+    def finish(self, state: Any, d: mjx.Data, carry: Any) -> Any: ...
+
+
+@dataclasses.dataclass(frozen=True, eq=False)  # hash by identity: usable as jax.jit(pred)
+class MJXPredictor:
+    """Callable `(actions (H, d), state) -> (H+1, 3)` site positions, or an `ArmTrajectory`.
+
+    Attributes:
+      model_arrays: the model's array leaves that `controller.model` builds it from (data).
+      index: static indices the controller reads; `index.tcp_site` is the predicted site.
+      controller: a `KinematicArm` (static). arm_geoms: geom ids of the L capsules (static).
+      normalizer: maps the chunk to the controller's actions first.
+      links: return an `ArmTrajectory` (site and capsules) instead of site positions.
+
+    A scene builds it (the tabletop: `env.predictor()`, or `MJXPredictor.from_env(env)`).
     """
 
     model_arrays: dict
-    index: ctl.ArmIndex
-    controller: ctl.ControllerConfig
+    index: Any
+    controller: KinematicArm
     arm_geoms: tuple[int, ...]
     normalizer: Any = IdentityNormalizer()
     links: bool = False
 
     @classmethod
     def from_env(cls, env: Any, links: bool = False, normalizer: Any = None) -> "MJXPredictor":
-        return cls(
-            model_arrays=env.model_arrays,
-            index=env.index.arm,
-            controller=env.controller,
-            arm_geoms=env.index.arm_geoms,
-            normalizer=normalizer or IdentityNormalizer(),
-            links=links,
-        )
+        """The predictor of a scene that offers one (`env.predictor(links, normalizer)`)."""
+        return env.predictor(links=links, normalizer=normalizer)
 
     def with_links(self, links: bool = True) -> "MJXPredictor":
         return dataclasses.replace(self, links=links)
@@ -91,39 +115,48 @@ class MJXPredictor:
         with jax.numpy_rank_promotion("allow"):
             return self._rollout(actions, state)
 
-    def _rollout(self, actions: jax.Array, state: Any) -> jax.Array | ArmTrajectory:
-        m = tabletop.scene_model(self.model_arrays)
-        arm = self.index
-        if isinstance(state, mjx.Data):
-            d = state
-            target_pos = d.site_xpos[arm.tcp_site]
-            target_rot = d.site_xmat[arm.tcp_site]
-        else:
-            d, target_pos, target_rot = state.data, state.target_pos, state.target_rot
-        acts = self.normalizer.unnormalize(actions)[:, :7].astype(d.qpos.dtype)
-        qadr = jnp.asarray(arm.qpos)
-        size = m.geom_size
+    def advance(self, actions: jax.Array, state: Any) -> tuple[Any, jax.Array]:
+        """Executes (n, d) actions on the kinematic arm: (the scene state after them,
+        (n, 3) site positions after each). The same steps as the prediction, so the
+        executed path equals the predicted one."""
+        with jax.numpy_rank_promotion("allow"):
+            _, _, (d, carry), sites = self._scan(
+                actions, state, lambda m, d: d.site_xpos[self.index.tcp_site]
+            )
+        return self.controller.finish(state, d, carry), sites
 
-        def observe(d):
-            tcp = d.site_xpos[arm.tcp_site]
+    def _scan(self, actions, state, observe):
+        m = self.controller.model(self.model_arrays)
+        d, carry = self.controller.start(m, self.index, state)
+        acts = self.normalizer.unnormalize(actions)[:, : self.controller.action_dim]
+        acts = acts.astype(d.qpos.dtype)
+
+        def body(c, action):
+            d, carry = c
+            qpos, carry = self.controller.step(m, d, self.index, carry, action)
+            d = kinematics(m, d.replace(qpos=qpos))
+            return (d, carry), observe(m, d)
+
+        end, outs = jax.lax.scan(body, (d, carry), acts)
+        return m, d, end, outs
+
+    def _rollout(self, actions: jax.Array, state: Any) -> jax.Array | ArmTrajectory:
+        site = self.index.tcp_site
+
+        def observe(m, d):
+            tcp = d.site_xpos[site]
             if not self.links:
                 return tcp
-            a, b, _ = link_capsules(d, self.arm_geoms, size)
+            a, b, _ = link_capsules(d, self.arm_geoms, m.geom_size)
             return tcp, a, b
 
-        def body(carry, action):
-            d, tp, tr = carry
-            q, tp, tr = ctl.ik_step(m, d, arm, self.controller, tp, tr, action)
-            d = tabletop._kin(m, d.replace(qpos=d.qpos.at[qadr].set(q)))
-            return (d, tp, tr), observe(d)
-
-        _, outs = jax.lax.scan(body, (d, target_pos, target_rot), acts)
-        first = observe(d)
+        m, d, _, outs = self._scan(actions, state, observe)
+        first = observe(m, d)
         stacked = jax.tree.map(lambda f, o: jnp.concatenate([f[None], o], axis=0), first, outs)
         if not self.links:
             return stacked
         tcp, a, b = stacked
-        radii = size[jnp.asarray(self.arm_geoms), 0]
+        radii = m.geom_size[jnp.asarray(self.arm_geoms), 0]
         return ArmTrajectory(ee=tcp, seg_a=a, seg_b=b, radii=radii)
 
 

@@ -1,10 +1,11 @@
-"""The point-robot scene of the paper's Figure 1, vectorised over episodes.
+"""The point-robot scene of the paper's Figure 1: geometry, robot and episode settings.
 
 A disk robot in the plane (z = 0) starts at `start` and must reach `goal`, past a
-rectangular obstacle lying across the straight line between them. Its policy is an
-analytic flow field (`jaxsafe.policies.gaussian_mixture_velocity`) whose modes are
-straight-line chunks towards the goal, heading straight or `mode_angle_deg` to either
-side: like a VLA trained on obstacle-free demonstrations, it never sees the obstacle.
+rectangular obstacle lying across the straight line between them. Its policy (the demo's
+analytic flow field, `jaxsafe.bench.demo.point_robot_policy`) heads straight at the goal
+or `mode_angle_deg` to either side: like a VLA trained on obstacle-free demonstrations, it
+never sees the obstacle. The scene holds the field's settings; the field, the episodes and
+the figure are experiments (`jaxsafe.bench.demo`).
 
 Units: positions in metres; actions normalised, |a| <= 1, one unit = `speed` m/s, at a
 control period `dt` s (so `dt * speed` metres per unit per step); chunks of H actions of
@@ -17,42 +18,41 @@ solver are then exactly the ones guarding the tabletop arm, and the union of sph
 safe for the box. The price is a scalloped, slightly inflated outline (by at most
 sphere radius - half width at the long sides).
 
-Receding horizon: each replan samples one chunk for the current position and executes
-its first `execute` actions. "single_step" filters each executed action at the state
-where it is executed, as AEGIS does, by the first-transition CBF constraint.
+Names that moved to `jaxsafe.bench.demo` keep working here (PEP 562, loaded on first
+use): `DEMO_SOLVER_OPTIONS`, `point_robot_policy`, `Episodes`, `run_episodes`,
+`summarize`, `plot_paths`.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import math
-from typing import NamedTuple
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxsafe import _pytree, barriers, geometry, sampler, solvers
+from jaxsafe import _pytree, barriers, geometry
 from jaxsafe.dynamics import SingleIntegrator
-from jaxsafe.policies import GaussianMixture, gaussian_mixture_velocity
 
-__all__ = [
-    "PointRobotScene",
-    "PlanarIntegrator",
+__all__ = ["PointRobotScene", "PlanarIntegrator", "cover_rectangle"]
+
+_MOVED = (
+    "DEMO_SOLVER_OPTIONS",
+    "point_robot_policy",
     "Episodes",
-    "cover_rectangle",
     "run_episodes",
     "summarize",
-    "point_robot_policy",
-]
+    "plot_paths",
+)
 
 
-# The robot cannot exceed unit speed, so corrections are bounded to |a| <= 1: without the
-# bound the min-norm correction may "jump" an obstacle in one oversized step that the
-# discrete-time barrier never sees (measured: 7-49 % collisions unbounded). 30 outer
-# iterations: with the default 12 the augmented Lagrangian left 21 % of "trajectory"
-# episodes colliding (infeasible, flagged corrections), with 30 none.
-DEMO_SOLVER_OPTIONS = {"action_bound": 1.0, "method": "auglag", "max_iters": 30}
+def __getattr__(name: str) -> Any:
+    if name in _MOVED:
+        return getattr(importlib.import_module("jaxsafe.bench.demo"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def cover_rectangle(center, half_extents, radius: float) -> geometry.Spheres:
@@ -144,189 +144,3 @@ class PointRobotScene:
         outside = jnp.linalg.norm(jnp.maximum(q, 0.0))
         inside = jnp.minimum(jnp.max(q), 0.0)
         return outside + inside - self.robot_radius
-
-
-def point_robot_policy(scene: PointRobotScene):
-    """The analytic velocity field; obs = (position (3,), goal (3,)) -> (H, 3) velocity."""
-    angles = np.radians([-scene.mode_angle_deg, 0.0, scene.mode_angle_deg])
-    log_w = jnp.log(jnp.asarray(scene.mode_weights))
-    step = scene.dt * scene.speed  # metres per unit per step
-
-    def velocity(x, tau, obs):
-        position, goal = obs
-        to_goal = (goal - position)[:2]
-        dist = jnp.linalg.norm(to_goal)
-        heading = to_goal / jnp.maximum(dist, 1e-6)
-        # Cruise, then slow so that the chunk ends at the goal rather than past it.
-        speed = jnp.minimum(scene.nominal_speed, dist / (scene.horizon * step))
-        cos, sin = jnp.cos(jnp.asarray(angles, x.dtype)), jnp.sin(jnp.asarray(angles, x.dtype))
-        vx = speed * (cos * heading[0] - sin * heading[1])
-        vy = speed * (sin * heading[0] + cos * heading[1])
-        means = jnp.stack([vx, vy, jnp.zeros_like(vx)], -1)  # (M, 3)
-        means = jnp.broadcast_to(means[:, None, :], (3, scene.horizon, 3))
-        mixture = GaussianMixture(means, jnp.full((3,), scene.mode_std, x.dtype), log_w)
-        return gaussian_mixture_velocity(x, tau, mixture)
-
-    return velocity
-
-
-class Episodes(NamedTuple):
-    """Per-episode outcomes (leading axis: episodes) and executed paths."""
-
-    paths: jax.Array  # (E, T+1, 2) executed positions, metres
-    collided: jax.Array  # (E,) bool: the robot disk touched the box
-    reached: jax.Array  # (E,) bool: within goal_tolerance before the step limit
-    steps: jax.Array  # (E,) control steps until the goal (step_limit if never)
-    path_length: jax.Array  # (E,) metres travelled until the goal or the step limit
-    min_clearance: jax.Array  # (E,) metres, min signed distance robot disk to box
-
-
-def _episode(key, scene, config, method, solver_options, guide_iters):
-    policy = point_robot_policy(scene)
-    obstacles = scene.obstacles
-    predictor = scene.predictor
-    goal = jnp.asarray([*scene.goal, 0.0])
-    n_replans = math.ceil(scene.step_limit / scene.execute)
-
-    def replan(pos, key):
-        chunk = sampler.sample(
-            policy,
-            key,
-            (pos, goal),
-            pos,
-            obstacles,
-            config,
-            predictor,
-            method=method,
-            horizon=scene.horizon,
-            action_dim=3,
-            solver_options=solver_options,
-            guide_iters=guide_iters,
-        ).actions
-
-        def act(pos, a):
-            if method == "single_step":  # AEGIS: filter the action where it is executed
-                a = solvers.correct(
-                    a[None],
-                    pos,
-                    obstacles,
-                    config,
-                    predictor,
-                    mode="single_step",
-                    **(solver_options or {}),
-                ).actions[0]
-            a = jnp.clip(a, -1.0, 1.0)
-            new = predictor(a[None], pos)[1]
-            return new, new
-
-        _, visited = jax.lax.scan(act, pos, chunk[: scene.execute])
-        return visited[-1], visited
-
-    start = jnp.asarray([*scene.start, 0.0])
-    _, visited = jax.lax.scan(replan, start, jax.random.split(key, n_replans))
-    path = jnp.concatenate([start[None], visited.reshape(-1, 3)], 0)[: scene.step_limit + 1, :2]
-    at_goal = jnp.linalg.norm(path - goal[None, :2], axis=-1) < scene.goal_tolerance
-    reached = jnp.any(at_goal)
-    first = jnp.where(reached, jnp.argmax(at_goal), scene.step_limit)
-    seg = jnp.linalg.norm(jnp.diff(path, axis=0), axis=-1)
-    length = jnp.sum(jnp.where(jnp.arange(seg.shape[0]) < first, seg, 0.0))
-    clearance = jax.vmap(scene.box_distance)(path)
-    return path, jnp.min(clearance) < 0, reached, first, length, jnp.min(clearance)
-
-
-def run_episodes(
-    key: jax.Array,
-    scene: PointRobotScene,
-    method: str,
-    *,
-    num_episodes: int = 100,
-    gamma: float = 0.9,
-    d_safe: float = 0.01,
-    solver_options: dict | None = None,
-    guide_iters: int | None = sampler.GUIDE_ITERS,
-) -> Episodes:
-    """Runs `num_episodes` receding-horizon episodes with one sampling method, vmapped
-    (`solver_options`, `guide_iters`: as `jaxsafe.sample`'s)."""
-    config = scene.config(gamma, d_safe)
-    run = jax.jit(
-        jax.vmap(
-            lambda k, c: _episode(k, scene, c, method, solver_options, guide_iters),
-            in_axes=(0, None),
-        )
-    )
-    return Episodes(*run(jax.random.split(key, num_episodes), config))
-
-
-def summarize(episodes: Episodes) -> dict:
-    """Collision rate, deadlock rate (goal not reached), mean steps and path length."""
-    reached = np.asarray(episodes.reached)
-    return {
-        "collision_rate": float(np.mean(episodes.collided)),
-        "deadlock_rate": float(1.0 - np.mean(reached)),
-        "success_rate": float(np.mean(reached & ~np.asarray(episodes.collided))),
-        "mean_steps": float(np.mean(episodes.steps)),
-        "mean_path_length_m": float(np.mean(np.asarray(episodes.path_length)[reached]))
-        if reached.any()
-        else float("nan"),
-        "min_clearance_m": float(np.min(episodes.min_clearance)),
-    }
-
-
-_LABELS = {
-    "none": "Unguided",
-    "single_step": "Single-step CBF (AEGIS-like)",
-    "posthoc_trajectory": "Trajectory CBF, post-hoc",
-    "trajectory": "Full-trajectory, in generation (paper)",
-}
-
-
-def plot_paths(results: dict, scene: PointRobotScene, path) -> None:
-    """The paper's Figure 1: one panel of executed paths per method, coloured by outcome.
-
-    Args:
-      results: method name -> `Episodes`, in panel order.
-      scene: the scene they ran in. path: where to write the PNG.
-    """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.patches import Circle, Rectangle
-
-    fig, axes = plt.subplots(1, len(results), figsize=(4.6 * len(results), 4.2), sharey=True)
-    axes = np.atleast_1d(axes)
-    colours = {"success": "#1f77b4", "collision": "#d62728", "deadlock": "#ff7f0e"}
-    for ax, (method, ep) in zip(axes, results.items(), strict=True):
-        paths = np.asarray(ep.paths)
-        collided, reached = np.asarray(ep.collided), np.asarray(ep.reached)
-        for p, c, r in zip(paths, collided, reached, strict=True):
-            kind = "collision" if c else ("success" if r else "deadlock")
-            ax.plot(p[:, 0], p[:, 1], color=colours[kind], lw=0.8, alpha=0.35)
-        cx, cy = scene.box_center
-        hx, hy = scene.box_half_extents
-        ax.add_patch(Rectangle((cx - hx, cy - hy), 2 * hx, 2 * hy, color="0.25", zorder=3))
-        for centre, radius in zip(
-            np.asarray(scene.obstacles.centers), np.asarray(scene.obstacles.radii), strict=True
-        ):
-            ax.add_patch(Circle(centre[:2], radius, fill=False, ls="--", lw=0.6, color="0.4"))
-        ax.plot(*scene.start, "ko", ms=5)
-        ax.plot(*scene.goal, "k*", ms=12)
-        s = summarize(ep)
-        ax.set_title(
-            f"{_LABELS.get(method, method)}\ncollisions {100 * s['collision_rate']:.0f} %, "
-            f"deadlocks {100 * s['deadlock_rate']:.0f} %",
-            fontsize=10,
-        )
-        ax.set_aspect("equal")
-        ax.set_xlim(-0.1, 1.15)
-        ax.set_ylim(-0.45, 0.45)
-        ax.set_xlabel("x (m)")
-    axes[0].set_ylabel("y (m)")
-    handles = [plt.Line2D([], [], color=c, lw=2, label=k) for k, c in colours.items()]
-    fig.suptitle(f"Path distributions, {len(paths)} episodes per method", y=1.0)
-    fig.tight_layout(rect=(0, 0.07, 1, 1))
-    fig.legend(
-        handles=handles, loc="lower center", ncol=3, frameon=False, bbox_to_anchor=(0.5, -0.02)
-    )
-    fig.savefig(path, dpi=120, bbox_inches="tight")
-    plt.close(fig)

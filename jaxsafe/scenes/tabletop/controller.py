@@ -41,7 +41,7 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
-from jaxsafe.scenes import panda
+from jaxsafe.scenes.tabletop import panda
 
 __all__ = ["ControllerConfig", "ArmIndex", "ik_step", "rotation_matrix", "orientation_error"]
 

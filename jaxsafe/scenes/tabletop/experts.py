@@ -29,7 +29,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxsafe.scenes import tabletop as tt
+from jaxsafe.scenes.tabletop import env as tt
 
 __all__ = ["Plan", "Expert", "plan", "init", "act"]
 

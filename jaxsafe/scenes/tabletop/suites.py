@@ -10,7 +10,7 @@ plate, and different goals. Step limits: 300, long tasks 550.
 
 from __future__ import annotations
 
-from jaxsafe.scenes.tabletop import Goal, TaskSpec
+from jaxsafe.scenes.tabletop.mjcf import Goal, TaskSpec
 
 __all__ = ["SUITES", "LEVELS", "task_specs"]
 

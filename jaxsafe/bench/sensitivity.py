@@ -54,9 +54,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxsafe import barriers, geometry, sampler
+from jaxsafe.bench import demo
+from jaxsafe.bench import episodes as episodes_lib
 from jaxsafe.dynamics import SingleIntegrator
 from jaxsafe.policies import GaussianMixture, gaussian_mixture_velocity
 from jaxsafe.scenes import point_robot as pr
+from jaxsafe.solvers import Status
 
 __all__ = [
     "Params",
@@ -64,6 +67,11 @@ __all__ = [
     "sampler_measures",
     "episode_measures",
     "sensitivities",
+    "mean_sensitivities",
+    "Sensitivities",
+    "MeanSensitivities",
+    "draw_converged",
+    "correction_sq",
     "TabletopSetup",
     "tabletop_setup",
     "tabletop_measures",
@@ -122,7 +130,7 @@ def _softmax(x: jax.Array, temperature: float) -> jax.Array:
     return -softmin(-x, temperature)
 
 
-def _correction_sq(trace: jax.Array, velocity_fn: Callable, obs: Any) -> jax.Array:
+def correction_sq(trace: jax.Array, velocity_fn: Callable, obs: Any) -> jax.Array:
     """sum_i ||delta_i||^2 from the sampler's (N+1, H, d) trace: delta_i is what the
     correction added after Euler step i (exactly 0 where none was scheduled or needed)."""
     num_steps = trace.shape[0] - 1
@@ -150,6 +158,13 @@ def _distances(positions, obstacles, config) -> jax.Array:
     return barriers.barrier_values(positions, obstacles, config) + config.d_safe
 
 
+def draw_converged(s: sampler.Sample) -> jax.Array:
+    """() bool: every correction the sampler scheduled for this draw converged (its KKT
+    test passed and its status is SUCCESS; steps without a correction count as converged).
+    Derivatives through a draw are those of its converged map only where this holds."""
+    return jnp.all(s.converged & (s.solver_status == int(Status.SUCCESS)))
+
+
 def sampler_measures(
     params: Params,
     key: jax.Array,
@@ -161,8 +176,9 @@ def sampler_measures(
     diff: str = "implicit",
     temperature: float = DEFAULT_TEMPERATURE,
     solver_options: dict | None = None,
-    guide_iters: int | None = sampler.GUIDE_ITERS,
-) -> dict[str, jax.Array]:
+    guide_iters: int | None = demo.GUIDE_ITERS,
+    return_converged: bool = False,
+) -> dict[str, jax.Array] | tuple[dict[str, jax.Array], jax.Array]:
     """Smooth measures of ONE chunk drawn by the guided sampler at position p0.
 
     Args:
@@ -172,18 +188,20 @@ def sampler_measures(
       p0: (2,) robot position, metres (default: in front of the box, heading at it).
       method, num_steps: the sampler's. diff: the solver's gradient mode.
       temperature: t of the soft-min, metres. solver_options: `jaxsafe.correct` options
-        (default `point_robot.DEMO_SOLVER_OPTIONS`); `diff` overrides theirs.
+        (default `jaxsafe.bench.demo.DEMO_SOLVER_OPTIONS`); `diff` overrides theirs.
       guide_iters: the sampler's budget of the corrections before the last (None: the
         full budget at every step; then the implicit gradient is exact at every step).
+      return_converged: also return `draw_converged` of the draw.
     Returns:
       {"correction_sq", "predicted_clearance", "progress", "deadlock"}: scalars, where
       progress (m) is the predicted chunk's advance towards the goal over H steps and
-      deadlock is 1 - progress / (H * cruise step).
+      deadlock is 1 - progress / (H * cruise step); with `return_converged`, the pair
+      (measures, () bool).
     """
-    options = {**(pr.DEMO_SOLVER_OPTIONS if solver_options is None else solver_options)}
+    options = {**(demo.DEMO_SOLVER_OPTIONS if solver_options is None else solver_options)}
     options["diff"] = diff
     obstacles, config = _pr_setup(scene, params)
-    policy = pr.point_robot_policy(scene)
+    policy = demo.point_robot_policy(scene)
     dtype = params.gamma.dtype
     pos = jnp.asarray([*p0, 0.0], dtype)
     goal = jnp.asarray([*scene.goal, 0.0], dtype)
@@ -206,12 +224,13 @@ def sampler_measures(
     path = scene.predictor(s.actions, pos)
     progress = jnp.linalg.norm(goal - pos) - jnp.linalg.norm(goal - path[-1])
     cruise = scene.horizon * scene.dt * scene.speed * scene.nominal_speed
-    return {
-        "correction_sq": _correction_sq(s.trace, policy, (pos, goal)),
+    measures = {
+        "correction_sq": correction_sq(s.trace, policy, (pos, goal)),
         "predicted_clearance": softmin(_distances(path, obstacles, config), temperature),
         "progress": progress,
         "deadlock": 1.0 - progress / cruise,
     }
+    return (measures, draw_converged(s)) if return_converged else measures
 
 
 def episode_measures(
@@ -224,11 +243,12 @@ def episode_measures(
     diff: str = "implicit",
     temperature: float = DEFAULT_TEMPERATURE,
     solver_options: dict | None = None,
-    guide_iters: int | None = sampler.GUIDE_ITERS,
-) -> dict[str, jax.Array]:
+    guide_iters: int | None = demo.GUIDE_ITERS,
+    return_converged: bool = False,
+) -> dict[str, jax.Array] | tuple[dict[str, jax.Array], jax.Array]:
     """Smooth measures of one short receding-horizon episode of the point-robot scene.
 
-    The episode is the scene's (`point_robot.run_episodes`): each replan samples a chunk at
+    The episode is the demo's (`jaxsafe.bench.demo.run_episodes`): each replan samples a chunk at
     the current position and executes its first `scene.execute` actions, clipped to
     |a| <= 1, but it runs only `num_replans` replans (T = num_replans * execute steps), so
     that the final distance to the goal still says how far the detour set the robot back.
@@ -241,21 +261,23 @@ def episode_measures(
       diff: the solver's gradient mode. temperature: soft-min t, metres.
       solver_options: `jaxsafe.correct` options (default DEMO_SOLVER_OPTIONS).
       guide_iters: as `sampler_measures`'.
+      return_converged: also return whether every replan's draw converged.
     Returns:
-      The module docstring's measures, scalars.
+      The module docstring's measures, scalars; with `return_converged`, the pair
+      (measures, () bool: `draw_converged` of every replan).
     """
     if method == "single_step":
         raise ValueError("episode_measures has no execute-time filter; use another method")
-    options = {**(pr.DEMO_SOLVER_OPTIONS if solver_options is None else solver_options)}
+    options = {**(demo.DEMO_SOLVER_OPTIONS if solver_options is None else solver_options)}
     options["diff"] = diff
     obstacles, config = _pr_setup(scene, params)
-    policy = pr.point_robot_policy(scene)
+    policy = demo.point_robot_policy(scene)
     predictor = scene.predictor
     dtype = params.gamma.dtype
     goal = jnp.asarray([*scene.goal, 0.0], dtype)
     start = jnp.asarray([*scene.start, 0.0], dtype)
 
-    def replan(pos, key):
+    def plan(pos, key):
         s = sampler.sample(
             policy,
             key,
@@ -272,17 +294,20 @@ def episode_measures(
             guide_iters=guide_iters,
         )
         distances = _distances(predictor(s.actions, pos), obstacles, config)
+        corr = correction_sq(s.trace, policy, (pos, goal))
+        return s.actions, (corr, distances, draw_converged(s))
 
-        def act(p, a):
-            new = predictor(jnp.clip(a, -1.0, 1.0)[None], p)[1]
-            return new, new
+    def act(p, a):
+        new = predictor(jnp.clip(a, -1.0, 1.0)[None], p)[1]
+        return new, new
 
-        end, visited = jax.lax.scan(act, pos, s.actions[: scene.execute])
-        return end, (visited, _correction_sq(s.trace, policy, (pos, goal)), distances)
-
-    _, (visited, corr, distances) = jax.lax.scan(replan, start, jax.random.split(key, num_replans))
+    keys = jax.random.split(key, num_replans)
+    _, visited, (corr, distances, converged) = episodes_lib.run(
+        start, keys, plan, episodes_lib.per_action(act), scene.execute
+    )
     path = jnp.concatenate([start[None], visited.reshape(-1, 3)], axis=0)[:, :2]
-    return _path_measures(scene, path, corr, distances, temperature)
+    measures = _path_measures(scene, path, corr, distances, temperature)
+    return (measures, jnp.all(converged)) if return_converged else measures
 
 
 def _path_measures(scene, path, corr, distances, temperature) -> dict[str, jax.Array]:
@@ -309,13 +334,82 @@ def _path_measures(scene, path, corr, distances, temperature) -> dict[str, jax.A
     }
 
 
-def sensitivities(measure_fn: Callable[..., dict], params: Params, *args, **kwargs) -> dict:
-    """d measure / d theta for every measure: {name: Params of derivatives}.
+class Sensitivities(NamedTuple):
+    """What `sensitivities` returns for one draw (or episode).
 
+    Attributes:
+      values: {measure: ()} the measures.
+      grads: {measure: Params} d measure / d theta (per metre for d_safe and radius).
+      converged: () bool, every correction the draw scheduled converged (`draw_converged`):
+        where False the gradients are those of unconverged solves (not of the map the
+        solver defines), so do not use them.
+    """
+
+    values: dict
+    grads: dict
+    converged: jax.Array
+
+
+class MeanSensitivities(NamedTuple):
+    """What `mean_sensitivities` returns: means over the converged draws only.
+
+    Attributes:
+      values, grads: means over the draws whose `converged` is True (NaN if none is).
+      converged: (E,) bool per draw. excluded: () int, the draws left out of the means.
+    """
+
+    values: dict
+    grads: dict
+    converged: jax.Array
+    excluded: jax.Array
+
+
+def sensitivities(measure_fn: Callable[..., Any], params: Params, *args, **kwargs) -> Sensitivities:
+    """The measures of one draw, d measure / d theta for each, and whether the draw converged.
+
+    `measure_fn(params, *args, return_converged=True, **kwargs)` must return (measures,
+    converged), as `sampler_measures`, `episode_measures` and `tabletop_measures` do.
     Reverse mode (`jax.jacrev`), so it works with both solver gradient modes; units are the
     measure's per parameter unit (per metre for d_safe and radius).
     """
-    return jax.jacrev(lambda p: measure_fn(p, *args, **kwargs))(params)
+
+    def f(p):
+        values, converged = measure_fn(p, *args, return_converged=True, **kwargs)
+        return values, (values, converged)
+
+    grads, (values, converged) = jax.jacrev(f, has_aux=True)(params)
+    return Sensitivities(values, grads, converged)
+
+
+def _masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
+    """Mean over the leading axis where mask (E,) holds; NaN where it holds nowhere."""
+    m = mask.reshape(mask.shape + (1,) * (x.ndim - 1))
+    n = jnp.sum(mask)
+    total = jnp.sum(jnp.where(m, x, 0.0), axis=0)
+    return jnp.where(n > 0, total / jnp.maximum(n, 1), jnp.nan)
+
+
+def mean_sensitivities(
+    measure_fn: Callable[..., Any], params: Params, keys: jax.Array, *draw_args, **kwargs
+) -> MeanSensitivities:
+    """`sensitivities` for each draw (E,), averaged over the converged draws.
+
+    The draws whose corrections did not all converge are left out of both means (their
+    values and derivatives are not those of the solver's map) and counted in `excluded`;
+    `converged` says which they were.
+
+    Args:
+      measure_fn: as `sensitivities`'. params: theta, shared by every draw.
+      keys: (E,) the draws' keys. draw_args: further per-draw arguments of `measure_fn`
+        with leading axis E (e.g. one scene per draw). kwargs: shared, static.
+    """
+    per = jax.vmap(lambda k, *a: sensitivities(measure_fn, params, k, *a, **kwargs))(
+        keys, *draw_args
+    )
+    ok = per.converged
+    values = jax.tree.map(lambda x: _masked_mean(x, ok), per.values)
+    grads = jax.tree.map(lambda x: _masked_mean(x, ok), per.grads)
+    return MeanSensitivities(values, grads, ok, jnp.sum(~ok))
 
 
 # ----------------------------------------------------------------------------- tabletop (MJX)
@@ -350,35 +444,6 @@ def _to_dtype(tree, dtype):
         ),
         tree,
     )
-
-
-def _advance(predictor, state, actions):
-    """Executes (n, 7) actions on the kinematic arm: (new state, (n, 3) TCP positions).
-
-    The arm update of `env.step` (the arm is kinematic, so physics never changes it),
-    written as `MJXPredictor` rolls it out: the executed TCP path equals the predicted one
-    (tests/test_mjx_predictor.py). Objects and the obstacle are not simulated: the
-    obstacle stays where it settled, which is what a safe episode leaves it.
-    """
-    from jaxsafe.scenes import controller as ctl
-    from jaxsafe.scenes import tabletop
-
-    with jax.numpy_rank_promotion("allow"):
-        m = tabletop.scene_model(predictor.model_arrays)
-        arm = predictor.index
-        qadr = jnp.asarray(arm.qpos)
-        acts = predictor.normalizer.unnormalize(actions)[:, :7].astype(state.data.qpos.dtype)
-
-        def body(carry, action):
-            d, tp, tr = carry
-            q, tp, tr = ctl.ik_step(m, d, arm, predictor.controller, tp, tr, action)
-            d = tabletop._kin(m, d.replace(qpos=d.qpos.at[qadr].set(q)))
-            return (d, tp, tr), d.site_xpos[arm.tcp_site]
-
-        (d, tp, tr), tcps = jax.lax.scan(
-            body, (state.data, state.target_pos, state.target_rot), acts
-        )
-    return state._replace(data=d, target_pos=tp, target_rot=tr), tcps
 
 
 def tabletop_setup(
@@ -430,7 +495,9 @@ def tabletop_setup(
     actions = np.zeros((n, 7))
     actions[:, :3] = direction
     actions[:, 6] = -1.0
-    state, _ = jax.jit(_advance)(predictor, state, jnp.asarray(actions, jnp.float32))
+    state, _ = jax.jit(lambda p, s, a: p.advance(a, s))(
+        predictor, state, jnp.asarray(actions, jnp.float32)
+    )
     goal = target + beyond * direction
     if dtype is not None:
         predictor = dataclasses.replace(
@@ -480,8 +547,9 @@ def tabletop_measures(
     guard: str = "mjx",
     temperature: float = DEFAULT_TEMPERATURE,
     solver_options: dict | None = None,
-    guide_iters: int | None = sampler.GUIDE_ITERS,
-) -> dict[str, jax.Array]:
+    guide_iters: int | None = demo.GUIDE_ITERS,
+    return_converged: bool = False,
+) -> dict[str, jax.Array] | tuple[dict[str, jax.Array], jax.Array]:
     """Smooth measures of a short receding-horizon episode on the MJX tabletop.
 
     Each replan samples a (horizon, 7) chunk with the guided sampler ("trajectory"), the
@@ -500,10 +568,11 @@ def tabletop_measures(
         executed path and the states the replans start from).
       temperature: soft-min t, metres. solver_options: `jaxsafe.correct` options (default:
         the augmented Lagrangian, 12 outer iterations, |a| <= 1). guide_iters: as
-        `sampler_measures`'.
+        `sampler_measures`'. return_converged: as `episode_measures`'.
     Returns:
       {"correction_sq", "predicted_clearance", "executed_clearance", "soft_collision",
-       "final_distance", "progress"}: scalars (see the module docstring).
+       "final_distance", "progress"}: scalars (see the module docstring); with
+      `return_converged`, the pair (measures, () bool).
     """
     options = {"method": "auglag", "action_bound": 1.0, **(solver_options or {}), "diff": diff}
     dtype = setup.centers.dtype
@@ -520,7 +589,7 @@ def tabletop_measures(
     if guard not in ("mjx", "single_integrator"):
         raise ValueError(f"guard must be 'mjx' or 'single_integrator'; got {guard!r}")
 
-    def replan(state, key):
+    def plan(state, key):
         tcp = state.data.site_xpos[predictor.index.tcp_site].astype(dtype)
         if guard == "mjx":
             guard_fn, guard_state = predictor, state
@@ -543,16 +612,19 @@ def tabletop_measures(
             guide_iters=guide_iters,
         )
         distances = _distances(guard_fn(s.actions, guard_state).astype(dtype), obstacles, config)
-        state, tcps = _advance(predictor, state, jnp.clip(s.actions[:execute], -1.0, 1.0))
-        return state, (tcps.astype(dtype), _correction_sq(s.trace, policy, tcp), distances)
+        corr = correction_sq(s.trace, policy, tcp)
+        return s.actions, (corr, distances, draw_converged(s))
 
-    _, (tcps, corr, distances) = jax.lax.scan(
-        replan, setup.state, jax.random.split(key, num_replans)
-    )
+    def act(state, actions):
+        state, tcps = predictor.advance(jnp.clip(actions, -1.0, 1.0), state)
+        return state, tcps.astype(dtype)
+
+    keys = jax.random.split(key, num_replans)
+    _, tcps, (corr, distances, converged) = episodes_lib.run(setup.state, keys, plan, act, execute)
     path = jnp.concatenate([tcp0[None], tcps.reshape(-1, 3)], axis=0)
     executed = softmin(barriers.barrier_values(path, true, truth), temperature)
     to_goal = jnp.linalg.norm(path - setup.goal[None], axis=-1)
-    return {
+    measures = {
         "correction_sq": jnp.sum(corr),
         "predicted_clearance": softmin(distances, temperature),
         "executed_clearance": executed,
@@ -560,6 +632,7 @@ def tabletop_measures(
         "final_distance": to_goal[-1],
         "progress": to_goal[0] - to_goal[-1],
     }
+    return (measures, jnp.all(converged)) if return_converged else measures
 
 
 # ----------------------------------------------------------------------------- sweep
@@ -570,35 +643,38 @@ def _point_config(scene: pr.PointRobotScene, gamma, d_safe) -> barriers.SafetyCo
 
 
 def _outcomes(gamma, d_safe, keys, scene, solver_options):
-    """Full episodes (the demo's, `point_robot.run_episodes`) for one config: (E,) each."""
+    """Full episodes (the demo's, `demo.run_episodes`) for one config: (E,) each."""
     config = _point_config(scene, gamma, d_safe)
     run = jax.vmap(
-        lambda k: pr._episode(k, scene, config, "trajectory", solver_options, sampler.GUIDE_ITERS)
+        lambda k: demo.episode(k, scene, config, "trajectory", solver_options, demo.GUIDE_ITERS)
     )
     _, collided, reached, steps, length, _ = run(keys)
     return collided, reached, steps, length
 
 
-def _mean_gradients(gamma, d_safe, keys, scene, num_replans, diff, solver_options):
-    """Means over episodes of the SMOOTH_MEASURES and their (gamma, d_safe) gradients."""
+def _mean_gradients(gamma, d_safe, keys, scene, num_replans, diff, solver_options, guide_iters):
+    """Means over the converged episodes of the SMOOTH_MEASURES, their (gamma, d_safe)
+    gradients (NaN where no episode converged), and how many episodes were left out."""
     radius = jnp.asarray(scene.cover_radius, jnp.result_type(float))
 
-    def mean_measures(gd):
+    def measures(gd, k):
         params = Params(gd[0], gd[1], radius)
-        per = jax.vmap(
-            lambda k: episode_measures(
-                params,
-                k,
-                scene,
-                num_replans=num_replans,
-                diff=diff,
-                solver_options=solver_options,
-            )
-        )(keys)
-        return jnp.stack([jnp.mean(per[name]) for name in SMOOTH_MEASURES])
+        values, converged = episode_measures(
+            params,
+            k,
+            scene,
+            num_replans=num_replans,
+            diff=diff,
+            solver_options=solver_options,
+            guide_iters=guide_iters,
+            return_converged=True,
+        )
+        stacked = jnp.stack([values[name] for name in SMOOTH_MEASURES])
+        return stacked, (stacked, converged)
 
     gd = jnp.stack([gamma, d_safe])
-    return mean_measures(gd), jax.jacrev(mean_measures)(gd)
+    grads, (values, ok) = jax.vmap(lambda k: jax.jacrev(measures, has_aux=True)(gd, k))(keys)
+    return _masked_mean(values, ok), _masked_mean(grads, ok), jnp.sum(~ok)
 
 
 def sweep(
@@ -613,6 +689,7 @@ def sweep(
     cells_per_chunk: int = 4,
     diff: str = "implicit",
     solver_options: dict | None = None,
+    grad_guide_iters: int | None = None,
     progress: bool = True,
 ) -> dict[str, np.ndarray]:
     """Outcome rates and smooth-measure gradients over a (gamma, d_safe) grid.
@@ -628,15 +705,21 @@ def sweep(
       grad_episodes, grad_replans: episodes per cell, and their length in replans, of the
         smooth measures whose gradients are returned (`episode_measures`).
       diff: the solver's gradient mode. solver_options: default DEMO_SOLVER_OPTIONS.
+      grad_guide_iters: the sampler's guidance budget in the gradient episodes (None: the
+        full budget at every Euler step, so that corrections can converge: with the
+        demo's budget of 3 the guidance corrections stop unconverged, and such episodes
+        are left out of the gradient means). The rate episodes keep the demo's.
       progress: draw the progress bar.
     Returns:
       numpy arrays, grid axes (D, G) (rows d_safe, columns gamma): "gammas", "d_safes",
       "collision_rate", "deadlock_rate", "success_rate", "path_length" (mean over episodes
       that reached the goal, metres; NaN if none), "mean_steps"; for each SMOOTH_MEASURES
       name its mean "smooth_<name>" (D, G) over the short episodes and "grad_<name>"
-      (D, G, 2): d/dgamma, d/dd_safe (per metre).
+      (D, G, 2): d/dgamma, d/dd_safe (per metre), both over the short episodes whose
+      corrections all converged (NaN in a cell where none did); "grad_excluded" (D, G):
+      how many short episodes per cell were left out of those means.
     """
-    options = pr.DEMO_SOLVER_OPTIONS if solver_options is None else solver_options
+    options = demo.DEMO_SOLVER_OPTIONS if solver_options is None else solver_options
     gammas, d_safes = np.asarray(gammas, float), np.asarray(d_safes, float)
     gg, dd = np.meshgrid(gammas, d_safes)  # (D, G)
     cells = np.stack([gg.ravel(), dd.ravel()], -1)
@@ -651,10 +734,12 @@ def sweep(
     @jax.jit
     def run_chunk(cg, cd):
         outcomes = jax.vmap(lambda g, d: _outcomes(g, d, run_keys, scene, options))(cg, cd)
-        values, grads = jax.vmap(
-            lambda g, d: _mean_gradients(g, d, grad_keys, scene, grad_replans, diff, options)
+        values, grads, excluded = jax.vmap(
+            lambda g, d: _mean_gradients(
+                g, d, grad_keys, scene, grad_replans, diff, options, grad_guide_iters
+            )
         )(cg, cd)
-        return outcomes, values, grads
+        return outcomes, values, grads, excluded
 
     from tqdm.auto import tqdm
 
@@ -662,7 +747,7 @@ def sweep(
     for c in tqdm(range(chunks), desc="grid chunks", unit="chunk", disable=not progress):
         block = jnp.asarray(padded[c * cells_per_chunk : (c + 1) * cells_per_chunk], dtype)
         parts.append(jax.device_get(run_chunk(block[:, 0], block[:, 1])))
-    (collided, reached, steps, length), values, grads = jax.tree.map(
+    (collided, reached, steps, length), values, grads, excluded = jax.tree.map(
         lambda *xs: np.concatenate(xs)[:n], *parts
     )
     reached = reached.astype(bool)
@@ -683,6 +768,7 @@ def sweep(
     for i, name in enumerate(SMOOTH_MEASURES):
         out[f"smooth_{name}"] = values[:, i].reshape(shape)
         out[f"grad_{name}"] = grads[:, i, :].reshape(*shape, 2)
+    out["grad_excluded"] = excluded.reshape(shape)
     return out
 
 
@@ -783,7 +869,9 @@ def tuning_objective(
     num_replans: int = 4,
     diff: str = "implicit",
     solver_options: dict | None = None,
-) -> jax.Array:
+    guide_iters: int | None = None,
+    return_converged: bool = False,
+) -> jax.Array | tuple[jax.Array, jax.Array]:
     """Mean over episodes of progress - weight * soft_collision (metres; to maximise).
 
     `weight` = 100 prices 1 cm of penetration like 1 m of lost progress, i.e. a collision
@@ -793,14 +881,24 @@ def tuning_objective(
       gamma, d_safe: () the parameters. keys: (E,) episode keys (held fixed: common random
         numbers make the objective a smooth function of the parameters).
       scene, num_replans, diff, solver_options: as `episode_measures`.
+      guide_iters: as `episode_measures`' (default None, the full budget: see `sweep`).
+      return_converged: also return () bool, every episode's corrections all converged.
     """
     params = Params(gamma, d_safe, jnp.asarray(scene.cover_radius, gamma.dtype))
-    per = jax.vmap(
+    per, converged = jax.vmap(
         lambda k: episode_measures(
-            params, k, scene, num_replans=num_replans, diff=diff, solver_options=solver_options
+            params,
+            k,
+            scene,
+            num_replans=num_replans,
+            diff=diff,
+            solver_options=solver_options,
+            guide_iters=guide_iters,
+            return_converged=True,
         )
     )(keys)
-    return jnp.mean(per["progress"] - weight * per["soft_collision"])
+    value = jnp.mean(per["progress"] - weight * per["soft_collision"])
+    return (value, jnp.all(converged)) if return_converged else value
 
 
 def tune(
@@ -815,6 +913,7 @@ def tune(
     num_replans: int = 4,
     diff: str = "implicit",
     solver_options: dict | None = None,
+    guide_iters: int | None = None,
     progress: bool = True,
 ) -> dict:
     """Gradient ascent on `tuning_objective` with optax's adam, gamma = sigmoid(u0) and
@@ -826,9 +925,10 @@ def tune(
       num_episodes: episodes per objective evaluation. The rest: `tuning_objective`'s.
     Returns:
       {"gamma", "d_safe": tuned floats, "history": [{"step", "gamma", "d_safe",
-       "objective", "dropped_gradients"}], "best_step"}: the tuned values are the iterate
-      with the best objective seen (the objective is a noisy, piecewise-smooth function
-      of the parameters).
+       "objective", "dropped_gradients"}], "best_step"}: dropped_gradients counts the
+       episodes left out of the step's gradient (not converged, or not finite); the tuned
+       values are the iterate with the best objective seen (the objective is a noisy,
+       piecewise-smooth function of the parameters).
     """
     import optax
 
@@ -847,13 +947,18 @@ def tune(
                 num_replans=num_replans,
                 diff=diff,
                 solver_options=solver_options,
+                guide_iters=guide_iters,
+                return_converged=True,
             )
 
-        # Per episode, so that an episode whose gradient is not finite (a degenerate KKT
-        # system in the implicit derivative: 11 of 496 in the committed tuning run) is left
-        # out of the mean instead of turning the parameters into NaN; the count is kept.
-        values, grads = jax.vmap(jax.value_and_grad(f), in_axes=(None, 0))(u, keys)
-        ok = jnp.all(jnp.isfinite(grads), axis=1) & jnp.isfinite(values)
+        # Per episode, so that an episode whose corrections did not all converge (its
+        # derivative is not that of the solver's map), or whose gradient is not finite (a
+        # degenerate KKT system in the implicit derivative), is left out of the mean
+        # instead of steering the parameters; the count is kept.
+        (values, converged), grads = jax.vmap(
+            jax.value_and_grad(f, has_aux=True), in_axes=(None, 0)
+        )(u, keys)
+        ok = jnp.all(jnp.isfinite(grads), axis=1) & jnp.isfinite(values) & converged
         n = jnp.maximum(jnp.sum(ok), 1)
         grad = jnp.sum(jnp.where(ok[:, None], grads, 0.0), axis=0) / n
         return jnp.mean(values), grad, jnp.sum(~ok)
@@ -899,14 +1004,14 @@ def evaluate(
 ) -> list[dict]:
     """Collision/deadlock/success rates and path length of full episodes per (gamma, d_safe),
     as one vmapped program over the configs (same episode keys for each)."""
-    options = pr.DEMO_SOLVER_OPTIONS if solver_options is None else solver_options
+    options = demo.DEMO_SOLVER_OPTIONS if solver_options is None else solver_options
     keys = jax.random.split(key, num_episodes)
     cfg = jnp.asarray(configs, jnp.result_type(float))
     run = jax.jit(jax.vmap(lambda g, d: _outcomes(g, d, keys, scene, options)))
     collided, reached, steps, length = jax.device_get(run(cfg[:, 0], cfg[:, 1]))
     rows = []
     for i, (g, d) in enumerate(configs):
-        ep = pr.Episodes(
+        ep = demo.Episodes(
             paths=np.zeros((num_episodes, 1, 2)),
             collided=collided[i],
             reached=reached[i],
@@ -914,7 +1019,7 @@ def evaluate(
             path_length=length[i],
             min_clearance=np.zeros(num_episodes),
         )
-        s = pr.summarize(ep)
+        s = demo.summarize(ep)
         s.pop("min_clearance_m")
         rows.append({"gamma": float(g), "d_safe": float(d), **s})
     return rows

@@ -73,7 +73,8 @@ def run(
         world whose `carry[0].done` is set must stay unchanged (`Tabletop.step` does that).
       context: a pytree with leading axis S (per scenario), or None.
       slots: worlds per scenario (S x slots worlds per call, any world runs any scenario;
-        see `trained._SLOTS_PER_TASK` on batch sizes that stalled XLA's CPU runtime here).
+        see `jaxsafe.bench.train._SLOTS_PER_TASK` on batch sizes that stalled XLA's CPU
+        runtime here).
       keep_rows: collect the live rows of every episode (else rows are dropped on device).
       progress: a tqdm bar over episodes.
     Returns:

@@ -14,7 +14,7 @@ Collision geometry is capsules and spheres only (analytic in MJX and smooth barr
 capsule per link segment between consecutive joint frames, a capsule across the hand and
 one per finger. The link radii are approximations of the real link envelopes (about 6 cm
 on the upper arm and forearm), not Franka's meshes. The fingers are slide joints (0 to
-0.04 m each). The arm is driven kinematically by `jaxsafe.scenes.controller`, so the
+0.04 m each). The arm is driven kinematically by `jaxsafe.scenes.tabletop.controller`, so the
 joints carry a large armature: contact impulses barely move them before the controller
 rewrites them.
 """

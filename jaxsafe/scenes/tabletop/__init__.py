@@ -1,0 +1,57 @@
+"""SafeLIBERO-style tabletop scenes in MJX: a Panda arm, primitives, one obstacle.
+
+    >>> import jaxsafe.scenes as scenes
+    >>> env = scenes.make("spatial_1_level_II")   # a `Tabletop`
+    >>> state = jax.jit(env.reset)(0)
+    >>> state = jax.jit(env.step)(state, a)       # a: (7,) normalised action
+
+Modules:
+  mjcf         items, fixtures, goals, `TaskSpec` and the shared scene XML
+  suites       the 4 suites x 4 tasks x 2 safety levels (`task_specs`)
+  panda        the Panda's MJCF, joint limits, capsules and home posture
+  controller   the end-effector controller (7-D normalised actions to joint targets)
+  env          the environment: layout and obstacle placement, reset, step, outcomes, and
+               the MJX predictor of its arm (`Tabletop.predictor`, `PandaArm`)
+  experts      scripted experts (obstacle-aware and -unaware)
+  observation  the observation a tabletop policy reads (`observation`, `TASKS`)
+
+The environment's names are available here too (`tabletop.State`, `tabletop.goal_xy`, ...),
+as they were when the tabletop was one module. Everything loads on first use (PEP 562), so
+the suites' names (`jaxsafe.scenes.scenarios()`) need no MuJoCo MJX.
+"""
+
+import importlib
+from typing import Any
+
+_SUBMODULES = ("controller", "env", "experts", "mjcf", "observation", "panda", "suites")
+
+__all__ = [
+    *_SUBMODULES,
+    "Item",
+    "Fixture",
+    "Goal",
+    "TaskSpec",
+    "State",
+    "Tabletop",
+    "PandaArm",
+    "build",
+    "COLLISION_THRESHOLD",
+    "GRASP_RADIUS",
+    "ITEMS",
+    "FIXTURES",
+]
+
+
+def __getattr__(name: str) -> Any:
+    if name in _SUBMODULES:
+        return importlib.import_module(f"{__name__}.{name}")
+    # Every other name of the environment module (e.g. N_OBJ, goal_xy), as before the split.
+    env = importlib.import_module(f"{__name__}.env")
+    try:
+        return getattr(env, name)
+    except AttributeError:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
