@@ -165,6 +165,11 @@ def test_moved_names_resolve():
         assert got is getattr(importlib.import_module(home), name), (module, name)
     for module, name, home in _MOVED_MODULES:
         assert getattr(importlib.import_module(module), name) is importlib.import_module(home)
+    from jaxsafe.bench import sensitivity
+
+    old = importlib.import_module("jaxsafe.sensitivity")
+    for name in sensitivity.__all__:
+        assert getattr(old, name) is getattr(sensitivity, name), name
 
 
 def test_policy_network_reads_the_scene_observation():
