@@ -1,4 +1,4 @@
-"""The min-norm correction (paper eq. 11): against scipy SLSQP, its statuses, its gradients.
+"""The min-norm correction (paper eq. 10): against scipy SLSQP, its statuses, its gradients.
 
 References are independent of the code under test: SLSQP with the analytic Jacobians of
 `benchmarks/solver_vs_slsqp.py` (checked here against jax), hand-built trivial cases, and
@@ -489,3 +489,141 @@ def test_every_solver_follows_the_one_chain_definition(x64, method, monkeypatch)
     for i, inst in enumerate(instances):
         delta = np.asarray(patched.delta[i]).reshape(-1)
         assert ref.violation_np(delta, inst, 0.45, 0.01) <= 1e-6
+
+
+class _Shifted:
+    """A user's own integrator: p_{j+1} = p_j + c * a_j[:3] + b, declared affine."""
+
+    def __init__(self, gains, drift):
+        self.gains, self.drift = jnp.asarray(gains), jnp.asarray(drift)
+
+    def __call__(self, actions, p0):
+        steps = self.gains[None] * actions[:, :3] + self.drift
+        return p0[None] + jnp.concatenate([jnp.zeros((1, 3)), jnp.cumsum(steps, axis=0)])
+
+    def step_gains(self, actions):
+        return self.gains
+
+
+def test_auto_picks_by_structure():
+    from jaxsafe.scenes.point_robot import PlanarIntegrator
+
+    affine = [jaxsafe.SingleIntegrator(), PlanarIntegrator(), _Shifted([0.01, 0.02, 0.0], 1e-3)]
+    for predictor in affine:
+        assert isinstance(predictor, jaxsafe.dynamics.AffinePredictor)
+        assert jaxsafe.solvers.resolve_method("auto", predictor).name == "interior"
+    generic = lambda a, p: jaxsafe.SingleIntegrator()(a, p)  # noqa: E731
+    assert jaxsafe.solvers.resolve_method("auto", generic).name == "auglag"
+    assert jaxsafe.solvers.resolve_method("sqp", affine[0]).name == "sqp"
+    options = jaxsafe.solvers.SQP(max_iters=7)
+    assert jaxsafe.solvers.resolve_method(options, generic) is options
+
+
+def test_declared_step_gains_are_the_predictors():
+    # The contract the interior point relies on: the points move by step_gains * a_j[:3]
+    # per step (checked by a jvp of the predictor itself, with a normaliser whose slopes
+    # differ per axis, and for the planar and a user's integrator).
+    from jaxsafe.scenes.point_robot import PlanarIntegrator
+
+    rng = np.random.default_rng(0)
+    quantile = jaxsafe.QuantileNormalizer(rng.uniform(-2, -1, 7), rng.uniform(1, 3, 7))
+    for predictor in (
+        jaxsafe.SingleIntegrator(normalizer=quantile),
+        PlanarIntegrator(),
+        _Shifted([0.01, 0.02, 0.0], 1e-3),
+    ):
+        a = jnp.asarray(rng.normal(size=(H_TEST, 7)), jnp.float32)
+        da = jnp.asarray(rng.normal(size=(H_TEST, 7)), jnp.float32)
+        _, dp = jax.jvp(lambda x, pr=predictor: pr(x, jnp.zeros(3)), (a,), (da,))
+        gains = predictor.step_gains(a)
+        steps = gains[None] * da[:, :3]
+        expect = jnp.concatenate([jnp.zeros((1, 3)), jnp.cumsum(steps, axis=0)])
+        np.testing.assert_allclose(dp, expect, rtol=1e-5, atol=1e-7)
+
+
+H_TEST = 10
+
+
+def test_interior_serves_a_users_affine_predictor(x64):
+    # The banded method on a predictor that is not the SingleIntegrator: its answer is the
+    # dense SQP's (the same problem), feasible, and converged.
+    predictor = _Shifted([0.01, 0.012, 0.008], 2e-4)
+    config = jaxsafe.SafetyConfig()
+    checked = 0
+    for inst in _same_k(6, 2):
+        args = (
+            jnp.asarray(inst["actions"]),
+            jnp.asarray(inst["p0"]),
+            jaxsafe.Spheres(jnp.asarray(inst["centers"]), jnp.asarray(inst["radii"])),
+            config,
+            predictor,
+        )
+        banded = jaxsafe.correct(*args)
+        dense = jaxsafe.correct(*args, method="sqp")
+        if int(dense.status) != Status.SUCCESS or not np.any(np.asarray(dense.delta)):
+            continue
+        assert int(banded.status) == Status.SUCCESS
+        assert float(banded.max_violation) <= 1e-7
+        objective = float(jnp.sum(banded.delta**2))
+        assert objective <= 1.01 * float(jnp.sum(dense.delta**2)) + 1e-12
+        checked += 1
+    assert checked >= 3
+
+
+def test_fallbacks_converge_what_the_method_leaves(x64):
+    # With a budget of 2 iterations the interior point leaves most chunks unconverged; the
+    # fallbacks (SQP from its answer, then the zero-motion blend) must turn every one of
+    # them into a converged or at least feasible answer, batched as single, and never
+    # INFEASIBLE: every instance starts outside all margins, so zero motion is feasible.
+    instances = _same_k(8, 2) + _same_k(8, 3)
+    config = jaxsafe.SafetyConfig(semi_axes=jnp.asarray(ref.SEMI_AXES))
+    predictor = jaxsafe.SingleIntegrator(**PREDICTOR_ARGS)
+    method = jaxsafe.solvers.Interior(max_iters=2)
+
+    def solve(polish, b):
+        def one(a, p, c, r):
+            return jaxsafe.correct(
+                a, p, jaxsafe.Spheres(c, r), config, predictor, method=method, polish=polish
+            )
+
+        return jax.jit(jax.vmap(one))(b["actions"], b["p0"], b["centers"], b["radii"])
+
+    for k in (2, 3):
+        b = _batch([i for i in instances if i["radii"].shape[0] == k], jnp.float64)
+        bare, polished = solve(False, b), solve(True, b)
+        bare_status = np.asarray(bare.status)
+        assert np.sum(bare_status != Status.SUCCESS) >= 3  # the budget does leave work
+        status = np.asarray(polished.status)
+        assert np.all(status != Status.INFEASIBLE)
+        assert np.mean(status == Status.SUCCESS) >= 0.75
+        assert float(np.max(polished.max_violation)) <= 1e-7
+        # Converged lanes are untouched by the fallbacks.
+        done = bare_status == Status.SUCCESS
+        np.testing.assert_array_equal(
+            np.asarray(polished.delta)[done], np.asarray(bare.delta)[done]
+        )
+
+
+def test_restore_blends_towards_zero_motion(x64):
+    # The last fallback on its own: from a wildly infeasible correction it returns one that
+    # satisfies the chain, along the segment towards zero motion.
+    from jaxsafe.solvers import problem
+
+    inst = _same_k(1, 2)[0]
+    actions, p0, obstacles, config, predictor = _problem(inst, jnp.float64)
+    prob = problem.Problem(actions, p0, obstacles, config, [], None)
+    bad = jnp.asarray(ref.STEP * 0 + 3.0) * jnp.ones((ref.H, 3))
+    g_bad = problem.residuals(prob, predictor, "trajectory", bad)
+    assert float(jnp.min(g_bad)) < 0
+    delta, found = problem.restore(prob, predictor, "trajectory", bad, 1e-7)
+    assert bool(found)
+    assert float(jnp.min(problem.residuals(prob, predictor, "trajectory", delta))) >= -1e-7
+    scale = (actions[:, :3] + delta) / (actions[:, :3] + bad)
+    np.testing.assert_allclose(scale, scale[0, 0], rtol=1e-9)  # one blend factor t
+    assert 0.0 <= float(scale[0, 0]) < 1.0
+
+
+def test_every_status_explains_itself():
+    for status in Status:
+        assert len(status.message) > 40
+    assert "max_iters" in Status.MAX_ITERS.message
