@@ -241,9 +241,11 @@ def iteration_histogram(solver, scenes, dtype, batch, seed):
     }
 
 
-def gamma_jumps(run, scenes, keys, dtype, draws=8, span=10):
+def gamma_jumps(run, scenes, keys, dtype, draws=16, span=10):
     """The largest change of the executed chunk (max abs, action units) per 1e-4 step of
     gamma, over `draws` scenes and `span` steps around each scene's gamma."""
+    import jax.numpy as jnp
+
     worst = 0.0
     for i in range(draws):
         g0 = float(np.clip(scenes[4][i], 0.2 + span * 1e-4, 1.0 - span * 1e-4))
@@ -251,7 +253,7 @@ def gamma_jumps(run, scenes, keys, dtype, draws=8, span=10):
         m = gammas.shape[0]
         rep = [np.repeat(s[i : i + 1], m, axis=0) for s in scenes[:6]]
         rep[4] = gammas
-        out = run(np.repeat(np.asarray(keys[i : i + 1]), m, axis=0), *rep)
+        out = run(jnp.repeat(keys[i : i + 1], m, axis=0), *rep)
         actions = np.asarray(out[0], np.float64)
         worst = max(worst, float(np.max(np.abs(np.diff(actions, axis=0)))))
     return worst
