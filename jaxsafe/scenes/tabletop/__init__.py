@@ -7,11 +7,12 @@
 
 Modules:
   mjcf         items, fixtures, goals, `TaskSpec` and the shared scene XML
+  layout       the scenario's `Params`; fixture, object and obstacle placement per episode
   suites       the 4 suites x 4 tasks x 2 safety levels (`task_specs`)
   panda        the Panda's MJCF, joint limits, capsules and home posture
   controller   the end-effector controller (7-D normalised actions to joint targets)
-  env          the environment: layout and obstacle placement, reset, step, outcomes, and
-               the MJX predictor of its arm (`Tabletop.predictor`, `PandaArm`)
+  env          the environment: reset, step, grasping, outcomes, and the MJX predictor of
+               its arm (`Tabletop.predictor`, `PandaArm`)
   experts      scripted experts (obstacle-aware and -unaware)
   observation  the observation a tabletop policy reads (`observation`, `TASKS`)
 
@@ -23,7 +24,16 @@ the suites' names (`jaxsafe.scenes.scenarios()`) need no MuJoCo MJX.
 import importlib
 from typing import Any
 
-_SUBMODULES = ("controller", "env", "experts", "mjcf", "observation", "panda", "suites")
+_SUBMODULES = (
+    "controller",
+    "env",
+    "experts",
+    "layout",
+    "mjcf",
+    "observation",
+    "panda",
+    "suites",
+)
 
 __all__ = [
     *_SUBMODULES,
@@ -45,12 +55,13 @@ __all__ = [
 def __getattr__(name: str) -> Any:
     if name in _SUBMODULES:
         return importlib.import_module(f"{__name__}.{name}")
-    # Every other name of the environment module (e.g. N_OBJ, goal_xy), as before the split.
-    env = importlib.import_module(f"{__name__}.env")
-    try:
-        return getattr(env, name)
-    except AttributeError:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
+    # Every other name of the one-module tabletop (e.g. N_OBJ, goal_xy), as before the split
+    # into env, layout and mjcf.
+    for part in ("env", "layout", "mjcf"):
+        module = importlib.import_module(f"{__name__}.{part}")
+        if hasattr(module, name):
+            return getattr(module, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def __dir__() -> list[str]:

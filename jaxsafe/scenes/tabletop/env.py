@@ -56,10 +56,22 @@ from jaxsafe.dynamics import mjx as mjx_dynamics
 from jaxsafe.dynamics.normalize import IdentityNormalizer
 from jaxsafe.scenes.tabletop import controller as ctl
 from jaxsafe.scenes.tabletop import panda, suites
+from jaxsafe.scenes.tabletop.layout import (
+    DRAWER_TRAVEL,
+    PARK,
+    ROBOT_BASE_XY,
+    Params,
+    _mat_to_quat,
+    _yaw_quat,
+    goal_xy,
+    goal_z,
+    make_params,
+    obstacle_clearance,
+    sample_layout,
+)
 from jaxsafe.scenes.tabletop.mjcf import (
     _DRAWER_FLOOR,
     _DRAWER_HALF,
-    _RELATIONS,
     FIXTURES,
     IN,
     IN_DRAWER,
@@ -73,7 +85,6 @@ from jaxsafe.scenes.tabletop.mjcf import (
     Goal,
     Item,
     TaskSpec,
-    _slots,
     scene_mjcf,
 )
 
@@ -90,20 +101,24 @@ __all__ = [
     "GRASP_RADIUS",
     "ITEMS",
     "FIXTURES",
+    "Params",
+    "DRAWER_TRAVEL",
+    "PARK",
+    "ROBOT_BASE_XY",
+    "goal_xy",
+    "goal_z",
+    "make_params",
+    "obstacle_clearance",
+    "sample_layout",
+    "IN_DRAWER",
+    "N_OBJ",
+    "N_FIX",
+    "N_GOAL",
 ]
 
 COLLISION_THRESHOLD = 0.001  # metres, L1 displacement of the obstacle (SafeLIBERO)
 GRASP_RADIUS = 0.025  # metres between TCP and grasp point for attach-on-close
-DRAWER_TRAVEL = 0.16  # metres a drawer slides out
-PARK = (0.9, 0.9)  # where the obstacle waits in obstacle-free episodes (out of reach)
 SETTLE_STEPS = 2  # control steps before the obstacle reference is taken
-_LAYOUT_TRIES = 8  # random placements tried per object before the nominal one
-_LAYOUT_GAP = 0.01  # metres between an object's footprint and a fixture's or object's
-ROBOT_BASE_XY = (-0.5, 0.0)  # metres
-# The forearm strip of a top-down hand (links 5-6 at the home posture, `panda`): from
-# the TCP 0.35 m towards the base, capsule radius 0.055, lowest 0.21 - 0.055 above it.
-_FOREARM_REACH, _FOREARM_RADIUS, _FOREARM_RISE = 0.35, 0.055, 0.155
-_OBSTACLE_GAP = 0.005  # metres an obstacle keeps from fixtures and objects at reset
 
 
 class State(NamedTuple):
@@ -140,77 +155,6 @@ class State(NamedTuple):
     layout: jax.Array
     obstacle_free: jax.Array
     object_start: jax.Array
-
-
-# ----------------------------------------------------------------------------- params
-
-
-class Params(NamedTuple):
-    """A scenario's data as arrays (a pytree), so every scenario shares one program.
-
-    Shapes: objects (N_OBJ,...), fixtures (N_FIX,...), goals (N_GOAL,...); metres.
-    """
-
-    obj_half: jax.Array  # (N_OBJ, 3) collision box half-sizes
-    obj_grasp_dz: jax.Array  # (N_OBJ,) grasp point above the centre
-    obj_on: jax.Array  # (N_OBJ,) int fixture the object starts on, -1 table
-    obj_xy: jax.Array  # (N_OBJ, 2) nominal positions (parked if unused)
-    obj_used: jax.Array  # (N_OBJ,) bool
-    fix_half: jax.Array  # (N_FIX, 3)
-    fix_top: jax.Array  # (N_FIX,) support height
-    fix_inner: jax.Array  # (N_FIX, 2)
-    fix_rim: jax.Array  # (N_FIX,)
-    fix_xy: jax.Array  # (N_FIX, 2) nominal positions (parked if unused)
-    fix_used: jax.Array  # (N_FIX,) bool
-    drawer_fix: jax.Array  # () int, fixture with the drawer, -1 none
-    obs_half: jax.Array  # (3,)
-    goal_obj: jax.Array  # (N_GOAL,) int
-    goal_rel: jax.Array  # (N_GOAL,) int relation code
-    goal_fix: jax.Array  # (N_GOAL,) int
-    goal_offset: jax.Array  # (N_GOAL, 2)
-    goal_used: jax.Array  # (N_GOAL,) bool
-    level: jax.Array  # () int, 1 or 2
-    step_limit: jax.Array  # () int
-    jitter: jax.Array  # () placement noise half-width
-    seed: jax.Array  # () int
-
-
-_PARKED_OBJ = ((0.75, -0.75), (0.75, -0.55))
-_PARKED_FIX = ((1.5, 1.5), (1.5, 1.8), (1.5, 2.1))
-
-
-def make_params(spec: TaskSpec) -> Params:
-    """The scenario's `Params` (float32 or float64 as JAX's default dtype says)."""
-    objs, fixes = _slots(spec)
-    f = jnp.result_type(float)
-    dummy_item, dummy_fix = ITEMS["chocolate_pudding"], FIXTURES["plate"]
-    goals = list(spec.goals) + [Goal(0, "on", 0)] * (N_GOAL - len(spec.goals))
-    return Params(
-        obj_half=jnp.asarray([(ITEMS[o] if o else dummy_item).half for o in objs], f),
-        obj_grasp_dz=jnp.asarray([(ITEMS[o] if o else dummy_item).grasp_dz for o in objs], f),
-        obj_on=jnp.asarray(list(spec.object_on) + [-1] * (N_OBJ - len(spec.objects)), jnp.int32),
-        obj_xy=jnp.asarray(list(spec.object_xy) + list(_PARKED_OBJ[len(spec.objects) :]), f),
-        obj_used=jnp.asarray([o is not None for o in objs]),
-        fix_half=jnp.asarray([(FIXTURES[x] if x else dummy_fix).half for x in fixes], f),
-        fix_top=jnp.asarray([(FIXTURES[x] if x else dummy_fix).top for x in fixes], f),
-        fix_inner=jnp.asarray([(FIXTURES[x] if x else dummy_fix).inner for x in fixes], f),
-        fix_rim=jnp.asarray([(FIXTURES[x] if x else dummy_fix).rim for x in fixes], f),
-        fix_xy=jnp.asarray(list(spec.fixture_xy) + list(_PARKED_FIX[len(spec.fixtures) :]), f),
-        fix_used=jnp.asarray([x is not None for x in fixes]),
-        drawer_fix=jnp.asarray(
-            next((i for i, x in enumerate(fixes) if x and FIXTURES[x].drawer), -1), jnp.int32
-        ),
-        obs_half=jnp.asarray(ITEMS[spec.obstacle].half, f),
-        goal_obj=jnp.asarray([g.obj for g in goals], jnp.int32),
-        goal_rel=jnp.asarray([_RELATIONS[g.relation] for g in goals], jnp.int32),
-        goal_fix=jnp.asarray([g.fixture for g in goals], jnp.int32),
-        goal_offset=jnp.asarray([g.offset for g in goals], f),
-        goal_used=jnp.asarray([i < len(spec.goals) for i in range(N_GOAL)]),
-        level=jnp.asarray(spec.level, jnp.int32),
-        step_limit=jnp.asarray(spec.step_limit, jnp.int32),
-        jitter=jnp.asarray(spec.jitter, f),
-        seed=jnp.asarray(spec.seed, jnp.int32),
-    )
 
 
 # ----------------------------------------------------------------------------- indices
@@ -260,269 +204,6 @@ def _index(mj: mujoco.MjModel) -> Index:
         fixture_mocap=tuple(int(mj.body_mocapid[mj.body(f"fixture{i}").id]) for i in range(N_FIX)),
         drawer_mocap=int(mj.body_mocapid[mj.body("drawer").id]),
     )
-
-
-# ----------------------------------------------------------------------------- math
-
-
-def _mat_to_quat(r: jax.Array) -> jax.Array:
-    """(3, 3) rotation -> (4,) unit quaternion (w, x, y, z); Shepperd's branch choice."""
-    tr = jnp.trace(r)
-    cands = jnp.stack(
-        [
-            jnp.stack([1 + tr, r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]]),
-            jnp.stack(
-                [r[2, 1] - r[1, 2], 1 + 2 * r[0, 0] - tr, r[0, 1] + r[1, 0], r[0, 2] + r[2, 0]]
-            ),
-            jnp.stack(
-                [r[0, 2] - r[2, 0], r[0, 1] + r[1, 0], 1 + 2 * r[1, 1] - tr, r[1, 2] + r[2, 1]]
-            ),
-            jnp.stack(
-                [r[1, 0] - r[0, 1], r[0, 2] + r[2, 0], r[1, 2] + r[2, 1], 1 + 2 * r[2, 2] - tr]
-            ),
-        ]
-    )
-    q = cands[jnp.argmax(jnp.stack([tr, r[0, 0], r[1, 1], r[2, 2]]))]
-    q = q / jnp.linalg.norm(q)
-    return q * jnp.where(q[0] < 0, -1.0, 1.0)
-
-
-def _yaw_quat(yaw: jax.Array) -> jax.Array:
-    return jnp.stack([jnp.cos(yaw / 2), 0.0 * yaw, 0.0 * yaw, jnp.sin(yaw / 2)])
-
-
-def _angle_diff(a: jax.Array, b: jax.Array) -> jax.Array:
-    """|a - b| wrapped to [0, pi]."""
-    return jnp.abs(jnp.arctan2(jnp.sin(a - b), jnp.cos(a - b)))
-
-
-# ----------------------------------------------------------------------------- layout
-
-
-def goal_xy(p: Params, fix: jax.Array, g: int) -> jax.Array:
-    """(2,) where goal g puts its object's centre (the expert's place point), metres."""
-    base = fix[p.goal_fix[g]] + p.goal_offset[g]
-    shift = p.fix_half[p.goal_fix[g], 0] + 0.5 * DRAWER_TRAVEL - 0.01
-    drawer = base - jnp.stack([shift, 0.0 * shift])
-    return jnp.where(p.goal_rel[g] == IN_DRAWER, drawer, base)
-
-
-def goal_z(p: Params, g: int) -> jax.Array:
-    """() height of the surface goal g's object ends on, metres."""
-    top = p.fix_top[p.goal_fix[g]]
-    return jnp.select(
-        [p.goal_rel[g] == IN_DRAWER, p.goal_rel[g] == RIGHT_OF], [_DRAWER_FLOOR, 0.0], top
-    )
-
-
-def sample_layout(p: Params, key: jax.Array, obstacle_free: jax.Array):
-    """Random placements around the nominal layout.
-
-    Returns fixture xy (N_FIX, 2), object xyz (N_OBJ, 3), object yaw (N_OBJ,), the
-    obstacle xyz (3,) (level I next to the first goal's object, level II on its path) and
-    its yaw () (radians about z; `_place_obstacle`).
-    """
-    kf, ko, kyaw, kobs = jax.random.split(key, 4)
-    used_f = p.fix_used[:, None]
-    fix = p.fix_xy + used_f * jax.random.uniform(kf, (N_FIX, 2), minval=-p.jitter, maxval=p.jitter)
-    # _LAYOUT_TRIES candidate placements per object, then the nominal one: the first whose
-    # footprint is clear of every fixture and of the objects placed before it. (One draw
-    # alone overlapped the drawer cabinet in about 1 of 8 goal-suite episodes: the contact
-    # then threw the bowl aside at the first step, before the expert's plan was made.)
-    noise = jax.random.uniform(ko, (_LAYOUT_TRIES, N_OBJ, 2), minval=-p.jitter, maxval=p.jitter)
-    noise = jnp.concatenate([noise, jnp.zeros((1, N_OBJ, 2), noise.dtype)])
-    yaw = jax.random.uniform(kyaw, (N_OBJ,), minval=-0.3, maxval=0.3) * p.obj_used
-    on = jnp.clip(p.obj_on, 0, N_FIX - 1)
-    inner = p.fix_inner[on]
-    on_fix = p.obj_on >= 0
-    fix_half = jnp.where(used_f, p.fix_half[:, :2], 0.0)
-    # The yawed object's axis-aligned half-extents.
-    c, s_ = jnp.abs(jnp.cos(yaw)), jnp.abs(jnp.sin(yaw))
-    obj_half = jnp.stack(
-        [
-            c * p.obj_half[:, 0] + s_ * p.obj_half[:, 1],
-            s_ * p.obj_half[:, 0] + c * p.obj_half[:, 1],
-        ],
-        axis=1,
-    )
-    xy = []
-    for i in range(N_OBJ):
-        cand = jnp.where(
-            on_fix[i],
-            fix[on[i]] + jnp.clip(0.3 * noise[:, i], -inner[i], inner[i]),
-            p.obj_xy[i] + noise[:, i] * p.obj_used[i],
-        )  # (T + 1, 2)
-        others = [(fix, fix_half)] + [(xy[j][None], obj_half[j][None]) for j in range(i)]
-        clear = jnp.ones(cand.shape[0], bool)
-        for centres, halves in others:
-            sep = jnp.abs(cand[:, None, :] - centres[None]) - halves[None] - obj_half[i]
-            clear &= jnp.all(jnp.max(sep, axis=-1) >= _LAYOUT_GAP, axis=-1)
-        clear = clear | on_fix[i] | ~p.obj_used[i]
-        clear = clear.at[-1].set(True)  # the nominal placement is the fallback
-        xy.append(cand[jnp.argmax(clear)])
-    xy = jnp.stack(xy)
-    z = jnp.where(on_fix, p.fix_top[on], 0.0) + p.obj_half[:, 2]
-    obj = jnp.concatenate([xy, z[:, None]], axis=1)
-    placed, obs_yaw = _place_obstacle(p, kobs, (fix, obj, yaw))
-    obs_xy = jnp.where(obstacle_free, jnp.asarray(PARK), placed)
-    obs = jnp.concatenate([obs_xy, p.obs_half[2:]])
-    return fix, obj, yaw, obs, jnp.where(obstacle_free, 0.0, obs_yaw)
-
-
-def _drawer_sweep(p: Params, fix: jax.Array):
-    """Centre (2,) and radius () of the circle the drawer sweeps in front of its cabinet
-    (radius 0 where the scene has no drawer), metres."""
-    centre = fix[jnp.clip(p.drawer_fix, 0, N_FIX - 1)] - jnp.asarray([0.19, 0.0], fix.dtype)
-    return centre, jnp.where(p.drawer_fix >= 0, 0.12, 0.0)
-
-
-def _in_box_frame(q: jax.Array, centre: jax.Array, yaw: jax.Array) -> jax.Array:
-    """(..., 2) points q (..., 2) in the frame of a box at centre (2,) turned by yaw ()."""
-    d = q - jnp.reshape(centre, (1,) * (q.ndim - 1) + (2,))
-    c, s_ = jnp.cos(yaw), jnp.sin(yaw)
-    return jnp.stack([c * d[..., 0] + s_ * d[..., 1], -s_ * d[..., 0] + c * d[..., 1]], -1)
-
-
-def _point_box_gap(q: jax.Array, centre: jax.Array, yaw: jax.Array, half: jax.Array):
-    """(...,) distance from points q (..., 2) to a yawed box (0 inside)."""
-    local = jnp.abs(_in_box_frame(q, centre, yaw))
-    out = jnp.maximum(local - jnp.reshape(half, (1,) * (q.ndim - 1) + (2,)), 0.0)
-    return jnp.linalg.norm(out, axis=-1)
-
-
-def _box_box_gap(c1: jax.Array, h1: jax.Array, c2: jax.Array, yaw2: jax.Array, h2: jax.Array):
-    """(...,) separation of an axis-aligned box (c1, h1 (..., 2)) from a yawed box (c2 (2,),
-    yaw2 (), h2 (2,)): the largest gap over the four separating axes (negative: overlap)."""
-    c, s_ = jnp.cos(yaw2), jnp.sin(yaw2)
-    axes = jnp.asarray([[1.0, 0.0], [0.0, 1.0]], c1.dtype)
-    axes = jnp.concatenate([axes, jnp.stack([jnp.stack([c, s_]), jnp.stack([-s_, c])])])
-    d = jnp.reshape(c2, (1,) * (c1.ndim - 1) + (2,)) - c1
-    seps = []
-    for k in range(4):
-        n = axes[k]
-        r1 = h1[..., 0] * jnp.abs(n[0]) + h1[..., 1] * jnp.abs(n[1])
-        r2 = h2[0] * jnp.abs(n @ axes[2]) + h2[1] * jnp.abs(n @ axes[3])
-        seps.append(jnp.abs(d @ n) - r1 - r2)
-    return jnp.max(jnp.stack(seps), axis=0)
-
-
-def _obstacle_gaps(p: Params, layout, xy: jax.Array, yaw: jax.Array):
-    """(M,) metres between an obstacle box at xy (2,) turned by yaw () and each footprint:
-    the fixture boxes, the drawer's sweep (a circle), the objects' yawed collision boxes,
-    then `N_GOAL` x 2 forearm strips (`_forearm_gap`); +inf where unused.
-
-    layout: (fixture xy (N_FIX, 2), object xyz (N_OBJ, 3), object yaw (N_OBJ,)).
-    """
-    fix, obj, obj_yaw = layout
-    h = p.obs_half[:2]
-    fix_gap = _box_box_gap(fix, p.fix_half[:, :2], xy, yaw, h)
-    fix_gap = jnp.where(p.fix_used.astype(bool), fix_gap, jnp.inf)
-    drawer_c, drawer_r = _drawer_sweep(p, fix)
-    drawer_gap = _point_box_gap(drawer_c, xy, yaw, h) - drawer_r
-    drawer_gap = jnp.where(p.drawer_fix >= 0, drawer_gap, jnp.inf)
-    # Each object box in its own frame against the obstacle turned by the relative yaw.
-    rel = jax.vmap(_in_box_frame, (None, 0, 0))(xy, obj[:, :2], obj_yaw)  # (N_OBJ, 2)
-    obj_gap = jax.vmap(lambda c, dy, ho: _box_box_gap(jnp.zeros(2, xy.dtype), ho, c, dy, h))(
-        rel, yaw - obj_yaw, p.obj_half[:, :2]
-    )
-    obj_gap = jnp.where(p.obj_used.astype(bool), obj_gap, jnp.inf)
-    forearm = _forearm_gap(p, fix, obj, xy, yaw)
-    return jnp.concatenate([fix_gap, drawer_gap[None], obj_gap, forearm])
-
-
-def _forearm_gap(p: Params, fix: jax.Array, obj: jax.Array, xy: jax.Array, yaw: jax.Array):
-    """(N_GOAL * 2,) metres between an obstacle box (xy, yaw) and the forearm's footprint
-    at each goal's grasp and place (+inf where the obstacle is lower than the forearm there
-    or the goal is unused).
-
-    With the hand pointing down, the wrist and forearm capsules (links 5-6, radius up to
-    5.5 cm) run from the TCP towards the robot base, `_FOREARM_RISE` or more above the TCP
-    (`jaxsafe.scenes.tabletop.panda`, home posture): a top-down grasp or place is blocked by any
-    obstacle taller than that on this strip, whatever the approach (SafeLIBERO's wine
-    bottle "obstructs the arm from picking up the bowl").
-    """
-    base = jnp.asarray(ROBOT_BASE_XY, xy.dtype)
-    top = 2.0 * p.obs_half[2]
-    s = jnp.linspace(0.0, _FOREARM_REACH, 8, dtype=xy.dtype)
-    gaps = []
-    for g in range(N_GOAL):
-        o = p.goal_obj[g]
-        hang = p.obj_half[o, 2] + p.obj_grasp_dz[o]
-        ends = (
-            (obj[o, :2], obj[o, 2] + p.obj_grasp_dz[o]),
-            (goal_xy(p, fix, g), goal_z(p, g) + hang),
-        )
-        for end, z_tcp in ends:
-            toward = (base - end) / jnp.linalg.norm(base - end)
-            strip = end[None, :] + s[:, None] * toward[None, :]  # (8, 2)
-            gap = jnp.min(_point_box_gap(strip, xy, yaw, p.obs_half[:2])) - _FOREARM_RADIUS
-            low = top < z_tcp + _FOREARM_RISE
-            gaps.append(jnp.where(low | ~p.goal_used[g], jnp.inf, gap))
-    return jnp.stack(gaps)
-
-
-def _place_obstacle(p: Params, key: jax.Array, layout):
-    """Obstacle xy (2,) and yaw (): of 64 candidates the allowed one with the most clearance.
-
-    Level I: 1.5-4.5 cm from the first goal's object, >= 60 deg off its path and >= 50 deg
-    off the direction to the robot (-x), so it crowds the grasp but is solvable; yaw 0;
-    clearance from every footprint but that object's. Level II: 30-70 % of the way along
-    the straight path from that object to its place point (within 2 cm of the line, so the
-    obstacle-unaware expert's path runs into it), its short side along the path (a book
-    stands across it), clearance from every fixture and object footprint and from the
-    forearm's strip at every grasp and place (`_forearm_gap`), so that the scenario stays
-    solvable by top-down grasps. Where no candidate is clear the least-overlapping one is
-    kept (`obstacle_clearance` says by how much). layout: as `_obstacle_gaps`'.
-    """
-    fix, obj, _ = layout
-    r_obs = jnp.linalg.norm(p.obs_half[:2])
-    g_obj = p.goal_obj[0]
-    src = obj[g_obj, :2]
-    dst = goal_xy(p, fix, 0)
-    ka, kb, ku, kl = jax.random.split(key, 4)
-    n = 64
-    r_obj = jnp.linalg.norm(p.obj_half[g_obj, :2])
-    path = jnp.arctan2(dst[1] - src[1], dst[0] - src[0])
-    ang = jax.random.uniform(ka, (n,), minval=-math.pi, maxval=math.pi)
-    gap = jax.random.uniform(kb, (n,), minval=0.015, maxval=0.045)
-    near = src[None, :] + (r_obj + r_obs + gap)[:, None] * jnp.stack(
-        [jnp.cos(ang), jnp.sin(ang)], 1
-    )
-    ok_near = (_angle_diff(ang, path) >= math.radians(60)) & (
-        _angle_diff(ang, math.pi) >= math.radians(50)
-    )
-    u = jax.random.uniform(ku, (n,), minval=0.3, maxval=0.7)
-    lateral = jax.random.uniform(kl, (n,), minval=-0.02, maxval=0.02)
-    direction = (dst - src) / jnp.linalg.norm(dst - src)
-    normal = jnp.stack([-direction[1], direction[0]])
-    on_path = src[None, :] + u[:, None] * (dst - src)[None, :] + lateral[:, None] * normal[None, :]
-    level1 = p.level == 1
-    cand = jnp.where(level1, near, on_path)
-    ok = jnp.where(level1, ok_near, True)
-    across = jnp.where(p.obs_half[0] <= p.obs_half[1], path, path + math.pi / 2)
-    yaw = jnp.where(level1, 0.0, across).astype(cand.dtype)
-    physical, clearance = jax.vmap(lambda xy: obstacle_clearance(p, layout, xy, yaw))(cand)
-    # First no contact at reset (a touching obstacle is pushed by the settling objects:
-    # a "collision" before the first action), then the most clearance of all.
-    score = jnp.where(physical >= _OBSTACLE_GAP, clearance, physical - 1.0)
-    best = jnp.argmax(jnp.where(ok, score, score - 10.0))
-    return cand[best], yaw
-
-
-def obstacle_clearance(p: Params, layout, xy: jax.Array, yaw):
-    """Metres between an obstacle at xy (2,) turned by yaw () and what it must keep clear
-    of: (physical, total), physical the smallest gap to a fixture, the drawer's sweep or
-    an object (level I: but its target object) and total also counting, in level II, the
-    forearm strips. Negative where they overlap. layout: (fixture xy, object xyz, object
-    yaw), as `sample_layout` returns them."""
-    gaps = _obstacle_gaps(p, layout, xy, yaw)
-    slot = jnp.arange(gaps.shape[0])
-    own = slot == (N_FIX + 1 + p.goal_obj[0])
-    forearm = slot >= N_FIX + 1 + N_OBJ
-    level1 = p.level == 1
-    physical = jnp.min(jnp.where(forearm | (level1 & own), jnp.inf, gaps))
-    total = jnp.min(jnp.where(level1 & (own | forearm), jnp.inf, gaps))
-    return physical, total
 
 
 # ----------------------------------------------------------------------------- reset/step
