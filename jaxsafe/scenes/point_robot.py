@@ -99,6 +99,12 @@ class PlanarIntegrator:
         planar = actions[:, :3] * jnp.asarray([1.0, 1.0, 0.0], actions.dtype)[None, :]
         return SingleIntegrator(dt=self.dt, scale=self.speed)(planar, p0)
 
+    def step_gains(self, actions: jax.Array) -> jax.Array:
+        """(3,) metres per unit per step: dt * speed in the plane, 0 in z
+        (`jaxsafe.dynamics.AffinePredictor`)."""
+        step = jnp.asarray(self.dt * self.speed, actions.dtype)
+        return step * jnp.asarray([1.0, 1.0, 0.0], actions.dtype)
+
 
 _pytree.register(PlanarIntegrator, ["dt", "speed"])
 
