@@ -8,7 +8,13 @@ import importlib
 from typing import Any
 
 from jaxsafe.dynamics.normalize import MeanStdNormalizer, QuantileNormalizer
-from jaxsafe.policies.adapters import Guarded, guard, normalizer_from_stats, wrap_velocity
+from jaxsafe.policies.adapters import (
+    Guarded,
+    guard,
+    normalizer_from_stats,
+    openpi_velocity,
+    wrap_velocity,
+)
 from jaxsafe.policies.analytic import GaussianMixture, gaussian_mixture_velocity
 from jaxsafe.policies.mlp import init_mlp, mlp_velocity
 from jaxsafe.policies.protocol import VelocityField, from_forward_time, to_forward_time
@@ -43,4 +49,5 @@ __all__ = [
     "Guarded",
     "wrap_velocity",
     "normalizer_from_stats",
+    "openpi_velocity",
 ]
