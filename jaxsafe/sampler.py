@@ -260,8 +260,10 @@ def sample(
         budget. "auto" (default): `GUIDE_ITERS_BY_METHOD` of the solver method (3 for
         the dense methods, the full budget for the interior point); None uses the full
         budget at every step.
-        The guidance corrections are differentiated through their iterations
-        (`diff="unrolled"`); `solver_options["diff"]` applies to the last one. Static.
+        A short guidance budget is differentiated through its iterations
+        (`diff="unrolled"`); `solver_options["diff"]` applies to the last correction.
+        Guidance corrections run without the fallbacks (`polish`), which serve the last,
+        executed one. Static.
     Returns:
       A `Sample`.
     Raises:
@@ -314,17 +316,19 @@ def sample(
         )
 
     last = num_steps - 1
-    # A smaller budget only where a guidance step exists (the schedule starts before the
-    # last step); the branch test is on the unbatched scan counter, a real branch.
-    split = guide_iters is not None and first < last
+    # Guidance steps exist where the schedule starts before the last step; the branch test
+    # is on the unbatched scan counter, a real branch. They run without the fallbacks,
+    # which serve the executed (last) correction, and on `guide_iters` if given.
+    # Implicit differentiation is exact only at a converged solution, which a short
+    # guidance solve need not reach: its derivative is taken through its few iterations
+    # instead (cheap at this budget); `diff` applies to the last step.
+    guide = {"polish": False}
+    if guide_iters is not None:
+        guide.update(max_iters=int(guide_iters), diff="unrolled")
 
     def correction(i, chunk):
-        if not split:
+        if first == last:
             return solve(chunk)
-        # Implicit differentiation is exact only at a converged solution, which a short
-        # guidance solve need not reach: its derivative is taken through its few
-        # iterations instead (cheap at this budget); `diff` applies to the last step.
-        guide = {"max_iters": int(guide_iters), "diff": "unrolled"}
         return jax.lax.cond(i == last, solve, lambda c: solve(c, **guide), chunk)
 
     def step(carry, inputs):
