@@ -32,8 +32,11 @@ from jaxsafe.bench import sensitivity as se
 STEPS = {"gamma": 1e-4, "d_safe": 1e-5, "radius": 1e-5}
 # The solves stop at the first iterate that passes their KKT test (1e-7 in float64), an
 # error that divided by h = 1e-5 is 1 % of a derivative: too coarse for these checks. An
-# unreachable tolerance makes every solve run its whole budget, converged to ~1e-12.
-FD_SOLVER = {**demo.DEMO_SOLVER_OPTIONS, "tol": 1e-15, "feas_tol": 1e-15}
+# unreachable tolerance makes every solve run its whole budget, converged to ~1e-12. Every
+# solve then counts as unconverged by design, so the fallbacks for unconverged chunks
+# (SQP, and the blend towards zero motion where feasibility to 1e-15 m is not reached)
+# must not run: they would replace the budget's answer, differently at each FD point.
+FD_SOLVER = {**demo.DEMO_SOLVER_OPTIONS, "tol": 1e-15, "feas_tol": 1e-15, "polish": False}
 REL, ABS = 0.02, 1e-7
 
 
