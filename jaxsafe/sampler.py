@@ -177,7 +177,10 @@ def _validate(
                 f"solver_options has unknown keys {unknown}; expected a subset of {allowed} "
                 f"(sample sets {_OWN_SOLVER_OPTIONS} from its method)"
             )
-        solvers.resolve_method(solver_options.get("method", "auto"), predictor)
+        try:
+            solvers.resolve_method(solver_options.get("method", "auto"), predictor)
+        except ValueError as err:
+            raise ValueError(f"solver_options['method']: {err}") from None
     if noise is None:
         _validate_key(key)
     else:

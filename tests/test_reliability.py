@@ -476,8 +476,12 @@ def test_bad_lane_is_flagged_and_neighbours_are_bit_identical(lanes, case):
 
 B = 8
 # Running the whole iteration budget (no stopping test: tol = feas_tol = 0) makes the
-# output a fixed function of the inputs, not of where a tolerance happened to cut.
-FULL_BUDGET = dict(tol=0.0, feas_tol=0.0)
+# output a fixed function of the inputs, not of where a tolerance happened to cut. Every
+# chunk then counts as unconverged, so the fallbacks stay off (they would replace the
+# budget's answer); and the method is SQP, whose arithmetic has no absolute constants
+# (the interior point's barrier floor and starting slacks are in action units), so that
+# scaling every length by a power of two scales its answer exactly.
+FULL_BUDGET = dict(method="sqp", tol=0.0, feas_tol=0.0, polish=False)
 # float32 error of one residual g = B_j - (1-gamma) B_{j-1} at the benchmark's scales:
 # positions p0 + 0.01 cumsum(a) of |p| <= 0.6 m carry <= (H + 2) eps32 0.6 m = 9e-7 m, the
 # distance ||v|| - ||v||/||v/r|| - rho (|v| <= 1 m) <= 6 eps32 1 m = 7e-7 m more, and the
@@ -574,10 +578,10 @@ def _reference_solves(inst, gamma, d_safe):
     "setting",
     [
         "paper",
-        # Found here: at the default budget (SQP, 20 iterations; 30 since) about 2 % of the hard
-        # setting's chunks that SLSQP solves come back INFEASIBLE (up to 1.7 mm, in
-        # float64 too: a budget limit, not rounding). Strict: it fails once fixed.
-        pytest.param("hard", marks=pytest.mark.xfail(strict=True, reason="SQP budget")),
+        # Found here: at SQP's budget alone about 2 % of the hard setting's chunks that
+        # SLSQP solves came back INFEASIBLE (up to 1.7 mm, in float64 too: a budget limit,
+        # not rounding); the default method's fallbacks now reach feasibility on them.
+        "hard",
     ],
 )
 def test_feasible_whenever_the_reference_is(setting):
