@@ -549,23 +549,23 @@ def test_interior_serves_a_users_affine_predictor(x64):
     # dense SQP's (the same problem), feasible, and converged.
     predictor = _Shifted([0.01, 0.012, 0.008], 2e-4)
     config = jaxsafe.SafetyConfig()
+    b = _batch(_same_k(6, 2), jnp.float64)
+
+    def solve(method):
+        def one(a, p, c, r):
+            return jaxsafe.correct(a, p, jaxsafe.Spheres(c, r), config, predictor, method=method)
+
+        return jax.jit(jax.vmap(one))(b["actions"], b["p0"], b["centers"], b["radii"])
+
+    banded, dense = solve("auto"), solve("sqp")
     checked = 0
-    for inst in _same_k(6, 2):
-        args = (
-            jnp.asarray(inst["actions"]),
-            jnp.asarray(inst["p0"]),
-            jaxsafe.Spheres(jnp.asarray(inst["centers"]), jnp.asarray(inst["radii"])),
-            config,
-            predictor,
-        )
-        banded = jaxsafe.correct(*args)
-        dense = jaxsafe.correct(*args, method="sqp")
-        if int(dense.status) != Status.SUCCESS or not np.any(np.asarray(dense.delta)):
+    for i in range(b["actions"].shape[0]):
+        if int(dense.status[i]) != Status.SUCCESS or not np.any(np.asarray(dense.delta[i])):
             continue
-        assert int(banded.status) == Status.SUCCESS
-        assert float(banded.max_violation) <= 1e-7
-        objective = float(jnp.sum(banded.delta**2))
-        assert objective <= 1.01 * float(jnp.sum(dense.delta**2)) + 1e-12
+        assert int(banded.status[i]) == Status.SUCCESS
+        assert float(banded.max_violation[i]) <= 1e-7
+        objective = float(jnp.sum(banded.delta[i] ** 2))
+        assert objective <= 1.01 * float(jnp.sum(dense.delta[i] ** 2)) + 1e-12
         checked += 1
     assert checked >= 3
 
