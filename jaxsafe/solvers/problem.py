@@ -396,8 +396,7 @@ def check_positive_int(name, value):
 def _lane_group(num):
     """How many unconverged chunks of a batch of `num` one fallback pass gathers: one at a
     time on the CPU, where the dense SQP ran slower per chunk in small batches than alone
-    (1,024 paper instances with their fallbacks: 11,600/s one at a time, 770/s in groups of
-    4, 3,000/s in groups of 64); on accelerators, where a pass costs its kernel launches,
+    (measured: docs/solvers.md); on accelerators, where a pass costs its kernel launches,
     a sixteenth of the batch (at least 16)."""
     if jax.default_backend() == "cpu":
         return 1
