@@ -1,8 +1,25 @@
-"""The episode pool's bookkeeping, on a counter environment (no MJX): every episode runs
-once, to its own length, its rows come back whole and in order, and its outcome lands in
-its (scenario, episode) cell whatever the slot count."""
+"""The episode pool.
+
+On a counter environment (no MJX): every episode runs once, to its own length, its rows
+come back whole and in order, and its outcome lands in its (scenario, episode) cell
+whatever the slot count and block; two processes under `jax.distributed` give the table
+of one.
+
+On the MJX tabletop (the aware expert): an episode's outcome and every step of its state
+are bit for bit the same alone in a pool of one world and inside a larger pool of another
+scenario too, and on 1 and 4 (forced host) devices. Before the pool ran fixed-width
+groups, the same episode's joint positions differed by ~1e-8 after its first step between
+a pool of 2 worlds and one of 8 (XLA's CPU fast-math code for a vmapped program depends on
+its batch width), and the difference grew to ~5e-5 within 130 steps."""
 
 import dataclasses
+import hashlib
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -11,6 +28,8 @@ import numpy as np
 import pytest
 
 from jaxsafe.bench import pool
+
+_HERE = Path(__file__).resolve().parent
 
 
 class _State(NamedTuple):
@@ -48,18 +67,33 @@ def _segment(env, ctx, carry, episode):
     return jax.lax.scan(body, carry, None, length=7)
 
 
-@pytest.mark.parametrize("slots", [1, 2, 3])
-def test_every_episode_runs_once_to_its_length(slots):
-    bases = [5, 11]
+_BASES = (5, 11)
+
+
+def _counter_pool(slots=2, block=None, distributed=False):
     envs = [
-        _CounterEnv({"base": jnp.int32(b)}, {"seed": jnp.int32(i)}) for i, b in enumerate(bases)
+        _CounterEnv({"base": jnp.int32(b)}, {"seed": jnp.int32(i)}) for i, b in enumerate(_BASES)
     ]
     context = jnp.asarray([0, 2], jnp.int32)
-    out, rows = pool.run(
-        envs, 5, _begin, _segment, context=context, slots=slots, keep_rows=True, progress=False
+    return pool.run(
+        envs,
+        5,
+        _begin,
+        _segment,
+        context=context,
+        slots=slots,
+        keep_rows=True,
+        progress=False,
+        block=block,
+        distributed=distributed,
     )
+
+
+@pytest.mark.parametrize("slots, block", [(1, None), (2, None), (3, None), (2, 3), (1, 4)])
+def test_every_episode_runs_once_to_its_length(slots, block):
+    out, rows = _counter_pool(slots, block)
     want = np.asarray(
-        [[b + 3 * e + c for e in range(5)] for b, c in zip(bases, [0, 2], strict=True)]
+        [[b + 3 * e + c for e in range(5)] for b, c in zip(_BASES, [0, 2], strict=True)]
     )
     np.testing.assert_array_equal(out["steps"], want)
     np.testing.assert_array_equal(out["success"], np.tile(np.arange(5) % 2 == 0, (2, 1)))
@@ -77,3 +111,151 @@ def test_rows_are_dropped_unless_kept():
     np.testing.assert_array_equal(out["steps"], [[4, 7, 10]])
     with pytest.raises(ValueError, match="episodes"):
         pool.run(envs, 0, _begin, _segment, progress=False)
+    with pytest.raises(ValueError, match="block"):
+        pool.run(envs, 1, _begin, _segment, block=0, progress=False)
+
+
+# ----------------------------------------------------------------------------- subprocesses
+
+
+def _python(code: str, env_extra: dict) -> subprocess.Popen:
+    env = {**os.environ, **env_extra, "PYTHONPATH": str(_HERE)}
+    return subprocess.Popen(
+        [sys.executable, "-c", code],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=str(_HERE.parent),
+    )
+
+
+def _finish(proc: subprocess.Popen, timeout: float) -> str:
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
+        raise AssertionError(f"worker timed out; stderr:\n{err[-3000:]}") from None
+    assert proc.returncode == 0, f"worker failed ({proc.returncode}); stderr:\n{err[-3000:]}"
+    return out
+
+
+def _table(out, rows) -> dict:
+    """Outcomes as lists and each episode's rows as a digest (JSON across processes)."""
+    digest = {
+        f"{i},{e}": hashlib.sha256(
+            b"".join(np.ascontiguousarray(x).tobytes() for x in jax.tree.leaves(r))
+        ).hexdigest()
+        for (i, e), r in sorted(rows.items())
+    }
+    return {"outcomes": {f: np.asarray(out[f]).tolist() for f in pool.OUTCOMES}, "rows": digest}
+
+
+_DISTRIBUTED_WORKER = """
+import json, sys
+import jax
+jax.config.update("jax_platforms", "cpu")
+from jaxsafe.bench import pool
+pool.init_distributed(f"localhost:{sys.argv[1]}", 2, int(sys.argv[2]))
+import test_pool
+out, rows = test_pool._counter_pool(slots=1, distributed=True)
+print("TABLE", json.dumps(test_pool._table(out, rows)))
+"""
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_give_the_table_of_one():
+    port = _free_port()
+    code = _DISTRIBUTED_WORKER.replace("sys.argv[1]", str(port))
+    flags = {"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false", "JAX_PLATFORMS": "cpu"}
+    procs = [_python(code.replace("sys.argv[2]", str(p)), flags) for p in range(2)]
+    outs = [_finish(p, 120) for p in procs]
+    tables = [json.loads(o.split("TABLE ", 1)[1]) for o in outs]
+    want = _table(*_counter_pool(slots=1))
+    assert tables[0] == want
+    assert tables[1] == want  # every process returns the whole table
+
+
+# ----------------------------------------------------------------------------- MJX
+
+
+_SCENARIO = "spatial_4_level_II"
+_PARTNER = "object_1_level_I"
+_EPISODES = 2
+
+
+def _expert_begin(env, ctx, episode):
+    from jaxsafe.scenes.tabletop import experts
+
+    key = jax.random.fold_in(jax.random.PRNGKey(env.params.seed), episode)  # as reset
+    state = env.reset_from_key(key, False)
+    return state, experts.init(env, state, True)
+
+
+def _expert_segment(env, ctx, carry, episode):
+    from jaxsafe.scenes.tabletop import experts
+
+    def body(c, _):
+        s, x = c
+        a, x_new = experts.act(env, s, x)
+        live = ~s.done
+        x_new = jax.tree.map(lambda n, o: jnp.where(live, n, o), x_new, x)
+        s = env.step(s, a)
+        return (s, x_new), {"live": live, "qpos": s.data.qpos, "fingers": s.fingers}
+
+    return jax.lax.scan(body, carry, None, length=50)
+
+
+def _expert_pools(devices=None) -> dict:
+    """The aware expert's episodes 0, 1 of `_SCENARIO` alone (one world) and beside
+    `_PARTNER` (four worlds), as `_table`s."""
+    import jaxsafe.scenes as scenes
+
+    env = scenes.make(_SCENARIO)
+    kw = dict(keep_rows=True, progress=False, devices=devices)
+    alone = pool.run([env], _EPISODES, _expert_begin, _expert_segment, slots=1, **kw)
+    mixed = pool.run(
+        [env, scenes.make(_PARTNER)], _EPISODES, _expert_begin, _expert_segment, slots=2, **kw
+    )
+    return {"alone": _table(*alone), "mixed": _table(*mixed)}
+
+
+_DEVICES_WORKER = """
+import json
+import jaxsafe
+jaxsafe.configure_cpu()
+import jax
+jax.config.update("jax_numpy_rank_promotion", "raise")
+assert jax.local_device_count() == 4, jax.local_devices()
+import test_pool
+print("TABLE", json.dumps(test_pool._expert_pools()["mixed"]))
+"""
+
+
+@pytest.fixture(scope="module")
+def expert_pools():
+    return _expert_pools()
+
+
+@pytest.mark.slow
+def test_an_episode_does_not_depend_on_its_pool(expert_pools):
+    alone, mixed = expert_pools["alone"], expert_pools["mixed"]
+    for f in pool.OUTCOMES:
+        assert alone["outcomes"][f][0] == mixed["outcomes"][f][0], f
+    assert min(alone["outcomes"]["steps"][0]) > 100  # real episodes, not an early stop
+    for e in range(_EPISODES):  # every step's joint positions, bit for bit
+        assert alone["rows"][f"0,{e}"] == mixed["rows"][f"0,{e}"], e
+
+
+@pytest.mark.slow
+def test_four_devices_give_the_outcomes_of_one(expert_pools):
+    flags = "--xla_force_host_platform_device_count=4 --xla_cpu_multi_thread_eigen=false"
+    proc = _python(_DEVICES_WORKER, {"XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"})
+    four = json.loads(_finish(proc, 600).split("TABLE ", 1)[1])
+    assert four == expert_pools["mixed"]

@@ -1,45 +1,104 @@
-"""Episode pools: many episodes of several scenarios on a fixed batch of vmapped worlds.
+"""Episode pools: many episodes of several scenarios on a fixed set of worlds, sharded over
+the local devices and, optionally, split over the processes of `jax.distributed`.
 
 Vmapping whole episodes (a `while_loop` until every world is done) makes a batch cost its
 longest episode: with long-suite episodes of 550 steps next to 130-step ones, 4x the steps
 that the episodes need were simulated. A pool instead keeps a fixed number of worlds busy:
-one compiled program advances every world by one segment (a fixed number of control
+one compiled program advances a group of worlds by one segment (a fixed number of control
 steps), then each world whose episode ended takes the next episode from a queue of all
 (scenario, episode) jobs, longest step limit first, so a world idles at most one segment
 per episode and the long episodes do not all finish last. Any world can run any scenario:
 the scenarios' model arrays and params are gathered per world.
 
+Reproducibility: an episode's outcome is a function of its (scenario, episode), of `begin`
+and `segment`, of `block` and of the backend, and of nothing else: not of the other
+scenarios or episodes in the pool, `slots`, the number of devices or of processes. The
+compiled programs always take one group of `block` worlds per device (G = devices x block
+worlds, sharded one block per device with `jax.shard_map` over a `Mesh` of the world axis),
+whatever the pool's size; a pool of W worlds runs ceil(W / G) groups through the same
+executables, and a group whose worlds have all finished is not run. This matters because
+XLA compiles a vmapped program differently for different batch widths: with XLA's CPU
+fast-math flags (`jaxsafe.configure_cpu`) the aware expert's spatial_4 level II episodes
+had joint positions ~1e-8 apart after their first control step in a pool of 2 worlds and
+in one of 8, and ~5e-5 apart after 130 steps; in an episode that passes close to a grasp
+radius or to the 1 mm collision threshold that flips the outcome (such episodes scored
+8/10 in one pool and 10/10 alone). The default `block` is 1 on the CPU (MJX gains
+little from vmapping there) and `_GPU_BLOCK` on accelerators; results are comparable
+only between runs with the same block.
+
 Notation:
   S        scenarios (envs sharing one compiled program, e.g. `jaxsafe.scenes.make`)
-  W        worlds, `slots` x S (or fewer when there are fewer jobs)
+  D        local devices of the mesh; B `block`, worlds per device per call; G = D x B
+  W        worlds: `slots` x S (or fewer when there are fewer jobs), rounded up to G
   carry    whatever `begin` returns; `carry[0]` is the tabletop `State`
 
 `begin(env, ctx, episode)` and `segment(env, ctx, carry, episode)` are pure functions of
-one world (the pool vmaps them over worlds; `env`'s params and model arrays are traced, so
-every scenario shares one compilation; `ctx` is the scenario's slice of the `context`
+one world (the pool vmaps them over a block; `env`'s params and model arrays are traced,
+so every scenario shares one compilation; `ctx` is the scenario's slice of the `context`
 pytree, e.g. its task index). `segment` returns (carry, rows): rows is a pytree with a
 leading time axis whose leaf "live" (T,) bool marks the steps taken while the episode ran;
 the pool keeps those rows of every episode, in order.
+
+Several hosts: call `init_distributed` (a thin `jax.distributed.initialize`) in every
+process first, then `run(..., distributed=True)` in every process with the same arguments:
+process p runs jobs p, p + P, p + 2P, ... of the queue on its own devices, and the
+outcomes (and rows) are gathered so that every process returns the whole table; process 0
+is the one that should write it (`is_writer`).
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
+import math
+import pickle
 from collections.abc import Callable, Sequence
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
-__all__ = ["run", "OUTCOMES"]
+__all__ = ["run", "OUTCOMES", "default_block", "init_distributed", "is_writer"]
 
 # Fields of the final `State` returned per episode.
 OUTCOMES = ("success", "collided", "robot_contact", "steps")
+_AXIS = "worlds"
+_GPU_BLOCK = 256  # worlds per accelerator per call by default
+_PROGRAMS: collections.OrderedDict = collections.OrderedDict()  # compiled groups, LRU
+_MAX_PROGRAMS = 8
 
 
-def _stack(trees):
-    return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
+def default_block(devices: Sequence[jax.Device] | None = None) -> int:
+    """Worlds per device per compiled call: 1 on the CPU, `_GPU_BLOCK` elsewhere."""
+    devices = devices or jax.local_devices()
+    return 1 if devices[0].platform == "cpu" else _GPU_BLOCK
+
+
+def init_distributed(
+    coordinator_address: str | None = None,
+    num_processes: int | None = None,
+    process_id: int | None = None,
+    **kwargs,
+) -> None:
+    """`jax.distributed.initialize` (arguments as there; None lets JAX detect a cluster),
+    unless this process is already initialised. Call it before any other JAX work."""
+    from jax._src import distributed as _dist  # the public module has no "is initialised"
+
+    if _dist.global_state.client is not None:
+        return
+    jax.distributed.initialize(coordinator_address, num_processes, process_id, **kwargs)
+
+
+def is_writer() -> bool:
+    """True in the process that should write a distributed pool's results (process 0)."""
+    return jax.process_index() == 0
+
+
+def _host_stack(trees):
+    return jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *trees)
 
 
 def _select(mask, new, old):
@@ -49,6 +108,43 @@ def _select(mask, new, old):
         return jnp.where(mask.reshape(mask.shape + (1,) * (n.ndim - 1)), n, o)
 
     return jax.tree.map(pick, new, old)
+
+
+def _programs(base, begin, segment, has_context, keep_rows, devices, block):
+    """(begin_fn, segment_fn, select_fn, sharding) over one group of G worlds, cached
+    across calls so that pools of any composition share the executables."""
+    key = (id(base), begin, segment, has_context, keep_rows, tuple(devices), block)
+    if key in _PROGRAMS:
+        _PROGRAMS.move_to_end(key)
+        return _PROGRAMS[key][1:]
+    mesh = Mesh(np.asarray(devices), (_AXIS,))
+    sharding = NamedSharding(mesh, P(_AXIS))
+
+    def env_of(arr, par):
+        return dataclasses.replace(base, model_arrays=arr, params=par)
+
+    def begin_one(arr, par, ctx, ep):
+        return begin(env_of(arr, par), ctx if has_context else None, ep)
+
+    def segment_one(arr, par, ctx, carry, ep):
+        carry, rows = segment(env_of(arr, par), ctx if has_context else None, carry, ep)
+        return carry, (rows if keep_rows else {"live": rows["live"]})
+
+    def per_device(f):
+        # shard_map: each device runs f vmapped over its own B worlds, the same program
+        # whatever the device count (no partitioner rewriting of MJX's gathers).
+        local = jax.shard_map(jax.vmap(f), mesh=mesh, in_specs=P(_AXIS), out_specs=P(_AXIS))
+        return jax.jit(local, in_shardings=sharding, out_shardings=sharding)
+
+    programs = (per_device(begin_one), per_device(segment_one), per_device(_select_one))
+    _PROGRAMS[key] = (base, *programs, sharding)
+    while len(_PROGRAMS) > _MAX_PROGRAMS:
+        _PROGRAMS.popitem(last=False)
+    return (*programs, sharding)
+
+
+def _select_one(mask, new, old):
+    return jax.tree.map(lambda n, o: jnp.where(mask, n, o), new, old)
 
 
 def run(
@@ -62,6 +158,9 @@ def run(
     keep_rows: bool = False,
     progress: bool = True,
     desc: str = "episodes",
+    block: int | None = None,
+    devices: Sequence[jax.Device] | None = None,
+    distributed: bool = False,
 ) -> tuple[dict[str, np.ndarray], dict]:
     """Runs episodes 0..episodes-1 of every env in a pool (module docstring).
 
@@ -72,11 +171,15 @@ def run(
       segment: `(env, ctx, carry, episode ()) -> (carry, rows)`; advance one segment. A
         world whose `carry[0].done` is set must stay unchanged (`Tabletop.step` does that).
       context: a pytree with leading axis S (per scenario), or None.
-      slots: worlds per scenario (S x slots worlds per call, any world runs any scenario;
-        see `jaxsafe.bench.train._SLOTS_PER_TASK` on batch sizes that stalled XLA's CPU
-        runtime here).
+      slots: worlds per scenario (S x slots worlds in all, rounded up to a whole number of
+        groups; any world runs any scenario). Outcomes do not depend on it.
       keep_rows: collect the live rows of every episode (else rows are dropped on device).
-      progress: a tqdm bar over episodes.
+      progress: a tqdm bar over episodes (process 0's share when distributed).
+      block: B, worlds per device in one compiled call (default `default_block`); the
+        only pool setting the outcomes depend on (module docstring).
+      devices: the local devices to shard the worlds over (default: all local devices).
+      distributed: split the job queue over the processes of `jax.distributed` (every
+        process calls `run` alike) and gather the results in every process.
     Returns:
       outcomes: {field: (S, episodes)} for `OUTCOMES` of the final states.
       rows: {(scenario, episode): rows pytree of numpy arrays (live steps only)} when
@@ -86,75 +189,113 @@ def run(
 
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1; got {episodes}")
+    devices = list(devices or jax.local_devices())
+    block = default_block(devices) if block is None else block
+    if block < 1:
+        raise ValueError(f"block must be >= 1; got {block}")
     base = envs[0]
-    arrays = _stack([e.model_arrays for e in envs])
-    params = _stack([e.params for e in envs])
     n_env = len(envs)
-    ctx_all = jnp.zeros((n_env,)) if context is None else context
+    arrays = _host_stack([e.model_arrays for e in envs])
+    params = _host_stack([e.params for e in envs])
+    ctx_all = np.zeros((n_env,)) if context is None else jax.tree.map(np.asarray, context)
     limits = [e.step_limit for e in envs]
     limit = max(limits)
     # The job queue: every (scenario, episode), longest step limit first (stable).
-    jobs = sorted(
+    queue = sorted(
         ((i, e) for i in range(n_env) for e in range(episodes)), key=lambda j: -limits[j[0]]
     )
-    n_w = max(1, min(slots * n_env, len(jobs)))
-
-    def env_of(arr, par):
-        return dataclasses.replace(base, model_arrays=arr, params=par)
-
-    def begin_one(arr, par, ctx, ep):
-        return begin(env_of(arr, par), None if context is None else ctx, ep)
-
-    def segment_one(arr, par, ctx, carry, ep):
-        carry, rows = segment(env_of(arr, par), None if context is None else ctx, carry, ep)
-        return carry, (rows if keep_rows else {"live": rows["live"]})
-
-    begin_fn = jax.jit(jax.vmap(begin_one))
-    segment_fn = jax.jit(jax.vmap(segment_one))
-    job_of = np.arange(n_w)  # (W,) index into jobs of each world's episode
+    n_proc, rank = (jax.process_count(), jax.process_index()) if distributed else (1, 0)
+    jobs = queue[rank::n_proc]
+    begin_fn, segment_fn, select_fn, sharding = _programs(
+        base, begin, segment, context is not None, keep_rows, devices, block
+    )
+    g_size = len(devices) * block
+    n_groups = max(1, math.ceil(min(slots * n_env, len(jobs)) / g_size))
+    n_w = n_groups * g_size
+    job_of = np.arange(n_w)  # (W,) index into jobs of each world's episode (>= len: none)
     next_job = n_w
 
-    def world_inputs():
-        j = np.minimum(job_of, len(jobs) - 1)
-        scen = jnp.asarray([jobs[k][0] for k in j], jnp.int32)
-        eps = jnp.asarray([jobs[k][1] for k in j], jnp.int32)
+    def group_inputs(g):
+        j = np.minimum(job_of[g * g_size : (g + 1) * g_size], max(len(jobs), 1) - 1)
+        pick = [jobs[k] if jobs else queue[0] for k in j]
+        scen = np.asarray([s for s, _ in pick])
+        eps = np.asarray([e for _, e in pick], np.int32)
         take = lambda x: x[scen]  # noqa: E731
-        return (
+        host = (
             jax.tree.map(take, arrays),
             jax.tree.map(take, params),
             jax.tree.map(take, ctx_all),
             eps,
         )
+        return jax.device_put(host, sharding)
 
-    inputs = world_inputs()
-    carry = begin_fn(*inputs)
     outcomes = {f: np.zeros((n_env, episodes), bool) for f in OUTCOMES}
     outcomes["steps"] = np.zeros((n_env, episodes), np.int32)
+    mine = np.zeros((n_env, episodes), bool)
+    for i, e in jobs:
+        mine[i, e] = True
     rows_of: dict = {}
-    bar = tqdm(total=len(jobs), desc=desc, unit="episode", disable=not progress)
-    while np.any(job_of < len(jobs)):
-        active = job_of < len(jobs)
-        carry, rows = segment_fn(*inputs[:3], carry, inputs[3])
-        state = carry[0]
-        final = {f: np.asarray(getattr(state, f)) for f in OUTCOMES}
-        ended = active & (np.asarray(state.done) | (final["steps"] >= limit))
-        if keep_rows:
-            host = jax.tree.map(np.asarray, rows)
-            for w in np.nonzero(active)[0]:
-                live = host["live"][w]
-                part = jax.tree.map(lambda x, w=w, live=live: x[w][live], host)
-                rows_of.setdefault(jobs[job_of[w]], []).append(part)
-        for w in np.nonzero(ended)[0]:
-            i, e = jobs[job_of[w]]
-            for f in OUTCOMES:
-                outcomes[f][i, e] = final[f][w]
-            job_of[w] = next_job  # the next job, or past the end: this world is finished
-            next_job += 1
-            bar.update(1)
-        restart = ended & (job_of < len(jobs))
-        if np.any(restart):
-            inputs = world_inputs()
-            carry = _select(jnp.asarray(restart), begin_fn(*inputs), carry)
+    inputs = [group_inputs(g) for g in range(n_groups)]
+    carry = [begin_fn(*inputs[g]) for g in range(n_groups)]
+    bar = tqdm(total=len(jobs), desc=desc, unit="episode", disable=not progress or rank != 0)
+    while jobs and np.any(job_of < len(jobs)):
+        busy = [
+            g for g in range(n_groups) if np.any(job_of[g * g_size : (g + 1) * g_size] < len(jobs))
+        ]
+        rows = {}
+        for g in busy:  # dispatch every group first, then read back
+            carry[g], rows[g] = segment_fn(*inputs[g][:3], carry[g], inputs[g][3])
+        for g in busy:
+            worlds = np.arange(g * g_size, (g + 1) * g_size)
+            active = job_of[worlds] < len(jobs)
+            state = carry[g][0]
+            final = {f: np.asarray(getattr(state, f)) for f in OUTCOMES}
+            ended = active & (np.asarray(state.done) | (final["steps"] >= limit))
+            if keep_rows:
+                host = jax.tree.map(np.asarray, rows[g])
+                for k in np.nonzero(active)[0]:
+                    live = host["live"][k]
+                    part = jax.tree.map(lambda x, k=k, live=live: x[k][live], host)
+                    rows_of.setdefault(jobs[job_of[worlds[k]]], []).append(part)
+            for k in np.nonzero(ended)[0]:
+                i, e = jobs[job_of[worlds[k]]]
+                for f in OUTCOMES:
+                    outcomes[f][i, e] = final[f][k]
+                job_of[worlds[k]] = next_job  # the next job, or none: this world is finished
+                next_job += 1
+                bar.update(1)
+            restart = ended & (job_of[worlds] < len(jobs))
+            if np.any(restart):
+                inputs[g] = group_inputs(g)
+                fresh = begin_fn(*inputs[g])
+                carry[g] = select_fn(jax.device_put(restart, sharding), fresh, carry[g])
     bar.close()
     rows = {k: jax.tree.map(lambda *xs: np.concatenate(xs), *parts) for k, parts in rows_of.items()}
+    if n_proc > 1:
+        outcomes, rows = _gather(outcomes, rows, mine, keep_rows)
     return outcomes, rows
+
+
+def _gather(outcomes: dict, rows: dict, mine: np.ndarray, keep_rows: bool) -> tuple[dict, dict]:
+    """Every process's share of the table, in every process (each cell has one owner)."""
+    from jax.experimental import multihost_utils as mh
+
+    owners = np.asarray(mh.process_allgather(mine))  # (P, S, E)
+    if not np.all(owners.sum(0) == 1):
+        raise RuntimeError("distributed pool: a (scenario, episode) ran in no or two processes")
+    owner = np.argmax(owners, axis=0)[None]
+    full = {}
+    for f, x in outcomes.items():
+        every = np.asarray(mh.process_allgather(x))
+        full[f] = np.take_along_axis(every, owner, axis=0)[0].astype(x.dtype)
+    if not keep_rows:  # the same in every process, so all or none take part below
+        return full, {}
+    blob = np.frombuffer(pickle.dumps(rows), np.uint8)
+    sizes = np.asarray(mh.process_allgather(np.asarray([blob.size], np.int64)))[:, 0]
+    padded = np.zeros(int(sizes.max()), np.uint8)
+    padded[: blob.size] = blob
+    every = np.asarray(mh.process_allgather(padded))
+    gathered: dict = {}
+    for p, size in enumerate(sizes):
+        gathered.update(pickle.loads(every[p, :size].tobytes()))
+    return full, gathered
