@@ -3,7 +3,7 @@
 What `jaxsafe train` runs (`train`): collect demonstrations of the obstacle-UNAWARE
 scripted expert (`jaxsafe.scenes.tabletop.experts`, aware=False) in obstacle-free versions
 of the 16 tasks (`reset_from_key(..., obstacle_free=True)`) in an episode pool
-(`jaxsafe.bench.pool`: one vmapped MJX program over tasks x worlds), then fit the network
+(`jaxsafe.bench.pool`: one MJX program for every task), then fit the network
 of `jaxsafe.policies.trained` by pi0's flow-matching loss (`flow_matching_loss`) and save
 the checkpoint. `rollout` runs the policy closed-loop through `jaxsafe.sample`.
 
@@ -50,10 +50,11 @@ __all__ = [
 ]
 
 _MIN_HALF_RANGE = 0.01  # floor of (q99 - q01) / 2: rotation dims are constant in the data
-# Worlds per task in one compiled call. On this shared 2-core CPU (jax 0.10.2) vmapped
-# MJX programs of 32 to 320 worlds hung inside XLA's runtime with its default threading
-# (every thread idle, the result never ready); with --xla_cpu_multi_thread_eigen=false and
-# the process pinned to one core they ran (README). 2 x 16 tasks = 32 worlds ran.
+# Worlds per task in the pool (each compiled call takes `pool.default_block` of them per
+# device, so the data does not depend on this). On this shared 2-core CPU (jax 0.10.2)
+# vmapped MJX programs of 32 to 320 worlds hung inside XLA's runtime with its default
+# threading (every thread idle, the result never ready); with
+# --xla_cpu_multi_thread_eigen=false and the process pinned to one core they ran (README).
 _SLOTS_PER_TASK = 2
 _BLOCK_STEPS = 50  # control steps between restarts of the worlds whose episode ended
 _GLITCH_CLEAR = 0.05  # metres from every grasp point (attach radius 0.025) for a glitch
@@ -106,11 +107,11 @@ def collect(
     """Rolls the obstacle-unaware expert out in obstacle-free episodes of `tasks`.
 
     A pool (`jaxsafe.bench.pool`) of `slots_per_task` worlds per task runs episodes back
-    to back, `block` control steps per compiled call (one program vmapped over tasks x
-    slots in MJX), so no world idles until the slowest episode of a batch ends (that cost
-    4x the simulated steps when every episode of a batch ran to the longest). Initial
-    states come from keys derived from `seed` (not the benchmark's seeded episodes
-    0..49). Only successful episodes are kept.
+    to back, `block` control steps per compiled call (one MJX program for every task, on
+    fixed-width groups of worlds), so no world idles until the slowest episode of a batch
+    ends (that cost 4x the simulated steps when every episode of a batch ran to the
+    longest). Initial states come from keys derived from `seed` (not the benchmark's
+    seeded episodes 0..49). Only successful episodes are kept.
 
     Perturbations (DART-style: the labels are always the clean expert action): per episode
     a translation noise std uniform in [0, action_noise], and with `grip_glitch` > 0 the
