@@ -627,3 +627,44 @@ def test_every_status_explains_itself():
     for status in Status:
         assert len(status.message) > 40
     assert "max_iters" in Status.MAX_ITERS.message
+
+
+class _TwoLinkArm:
+    """A predictor that returns an `ArmTrajectory` (no MJX): the single integrator's
+    end effector and one capsule from 0.15 m behind it to 0.05 m behind it (along -x)."""
+
+    def __init__(self):
+        self.inner = jaxsafe.SingleIntegrator()
+
+    def __call__(self, actions, p0):
+        ee = self.inner(actions, p0)
+        back = jnp.asarray([-0.15, 0.0, 0.0], ee.dtype)
+        near = jnp.asarray([-0.05, 0.0, 0.0], ee.dtype)
+        return jaxsafe.ArmTrajectory(
+            ee=ee,
+            seg_a=(ee + back[None, :])[:, None, :],
+            seg_b=(ee + near[None, :])[:, None, :],
+            radii=jnp.asarray([0.02], ee.dtype),
+        )
+
+
+@pytest.mark.parametrize(("method", "mode"), [("auglag", "trajectory"), ("sqp", "single_step")])
+def test_dense_methods_serve_an_arm_predictor(x64, method, mode):
+    # The link, not the end effector, runs into the obstacle (a chunk moving in -x): the
+    # whole-arm chain must hold after the correction, inside the action bound.
+    pred = _TwoLinkArm()
+    config = jaxsafe.SafetyConfig()
+    obstacles = jaxsafe.Spheres(centers=[[-0.218, 0.0, 0.0]], radii=[0.03])  # link B_0 = 8 mm
+    chunk = jnp.zeros((10, 7)).at[:, 0].set(-0.9)
+    p0 = jnp.zeros(3)
+    before = jaxsafe.cbf_residuals(chunk, p0, obstacles, config, pred, mode)
+    assert before.shape == (10 if mode == "trajectory" else 1, 2)
+    assert float(before[:, 1].min()) < 0 <= float(before[:, 0].min())  # only the link
+    fixed = jaxsafe.correct(
+        chunk, p0, obstacles, config, pred, mode=mode, method=method, action_bound=1.0
+    )
+    after = jaxsafe.cbf_residuals(fixed.actions, p0, obstacles, config, pred, mode)
+    assert int(fixed.status) == Status.SUCCESS
+    assert float(after.min()) >= -1e-7
+    assert float(jnp.abs(fixed.actions[:, :3]).max()) <= 1.0 + 1e-9
+    assert float(jnp.linalg.norm(fixed.delta)) > 0

@@ -193,8 +193,12 @@ def _solve_at_full_precision(opts, actions, p0, obstacles, config, predictor, in
 
     predictor_s = rebuild(pred_s)
     positions0 = predictor_s(actions_s, p0_s)
-    b0 = barriers.barrier_values(positions0[:1], obstacles_s, config_s)
+    # Row 0 of all the barriers, not the barriers of positions0[:1]: an arm predictor's
+    # `ArmTrajectory` is no array to slice.
+    b0 = barriers.barrier_values(positions0, obstacles_s, config_s)[:1]
     start_unsafe = jnp.any(b0 < 0)
+    # Barriers per point: K, or (L + 1) K for an arm (the end effector's and each link's).
+    k = b0.shape[1]
 
     in_box = jnp.all(lo <= 0) & jnp.all(hi >= 0)
     if init is None:

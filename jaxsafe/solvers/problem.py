@@ -105,8 +105,9 @@ class Correction(NamedTuple):
         0 for a chunk that was already safe).
       converged: () bool, feasible and KKT residual below tolerance.
       status: () int32, a `Status` code.
-      multipliers: (Hc, K) multipliers of the CBF constraints (objective 1/2||delta||^2),
-        action units^2 per metre; pass the whole `Correction` as `init` to warm-start.
+      multipliers: (Hc, K) multipliers of the CBF constraints ((Hc, (L+1) K) for an arm
+        predictor's `ArmTrajectory`; objective 1/2||delta||^2), action units^2 per metre;
+        pass the whole `Correction` as `init` to warm-start.
       kkt_residual: () the scaled KKT residual at `actions` (stationarity and
         complementarity, dimensionless).
     """
@@ -184,6 +185,15 @@ def linearize(prob, predictor, mode, delta, full=False):
         p = predictor(shifted(prob, dlt), prob.p0)
         return p, p
 
+    shape = jax.eval_shape(lambda: predictor(shifted(prob, delta), prob.p0))
+    if not isinstance(shape, jax.ShapeDtypeStruct):
+        # Not points (an arm predictor's `ArmTrajectory`: link capsules as well): the
+        # barriers are not pointwise in one (H+1, 3) array, so J comes from jacfwd of g
+        # itself; no position Hessian (`lagrangian_hessian` then gives the identity).
+        g = residuals(prob, predictor, mode, delta)
+        jac = jax.jacfwd(lambda x: residuals(prob, predictor, mode, x))(delta)
+        jac = jac.reshape(g.shape[0], delta.size)
+        return (g, jac, None, None, None) if full else (g, jac)
     jac_p, positions = jax.jacfwd(positions_of, has_aux=True)(delta)
     values, barrier_jvp = jax.linearize(
         lambda p: barriers.barrier_values(p, prob.obstacles, prob.config), positions
@@ -216,6 +226,8 @@ def lagrangian_hessian(prob, mode, lam, positions, values, jac_p):
     chain applied to lam), so its position Hessian is block diagonal, (H+1) 3x3 blocks,
     and three Hessian-vector products (one per axis, all points at once) give all of it.
     """
+    if positions is None:  # `linearize` of a predictor that returns no points
+        return jnp.eye(prob.actions.shape[0] * 3, dtype=prob.actions.dtype)
     _, adjoint = jax.vjp(
         lambda b: barriers.residuals_from_barriers(b, prob.config.gamma, mode).reshape(-1),
         values,
