@@ -5,6 +5,9 @@ jaxsafe demo      the paper's Figure 1 on the point robot: 100 episodes per meth
 jaxsafe barrier   the barrier chain of one chunk heading into an obstacle, step by step
 jaxsafe sensitivity  a (gamma, d_safe) sweep of the point robot's outcome rates with the
                   gradients of smooth outcome measures drawn over it (PNG)
+jaxsafe bench     SafeLIBERO-MJX: the paper's Table 1 on the 32 MJX tabletop scenarios,
+                  five methods (none, aegis, posthoc_trajectory, trajectory,
+                  trajectory_arm) with the shipped policy; results JSON, markdown, figure
 jaxsafe train     collect obstacle-unaware expert demonstrations in MJX and train the
                   tabletop flow-matching policy (npz + json checkpoint)
 
@@ -168,6 +171,16 @@ def _train(args) -> None:
     print(f"Checkpoint written to {Path(args.out).resolve()}.npz/.json")
 
 
+def _bench(args) -> None:
+    from jaxsafe.bench import safelibero
+
+    try:
+        rows = safelibero.main(args, out_dir=args.out_dir)
+    except ValueError as err:
+        raise SystemExit(f"jaxsafe bench: {err}") from None
+    print(f"{len(rows)} rows written to {Path(args.out_dir).resolve()}")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="jaxsafe", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -187,6 +200,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     sens.add_argument("--grad-episodes", type=int, default=4, help="short episodes per cell")
     sens.add_argument("--seed", type=int, default=0)
     sens.add_argument("--out", default="jaxsafe_sensitivity.png", help="figure path (PNG)")
+    bench = sub.add_parser("bench", help="SafeLIBERO-MJX: five methods on the 32 scenes")
+    given = list(sys.argv[1:] if argv is None else argv)
+    if given[:1] == ["bench"]:  # its options come from the experiments layer: import it only then
+        from jaxsafe.bench.safelibero import add_arguments
+
+        add_arguments(bench)
+        bench.add_argument("--out-dir", default=".", help="where the results files go")
     train = sub.add_parser("train", help="train the tabletop flow-matching policy")
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--out", default="tabletop_flow", help="checkpoint path (no suffix)")
@@ -213,6 +233,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if min(args.gammas, args.d_safes, args.episodes, args.grad_episodes) < 1:
             parser.error("--gammas, --d-safes, --episodes and --grad-episodes must be >= 1")
         _sensitivity(args)
+    elif args.command == "bench":
+        _bench(args)
     elif args.command == "train":
         _train(args)
     return 0

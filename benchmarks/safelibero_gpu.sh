@@ -1,0 +1,84 @@
+#!/usr/bin/env bash
+# SafeLIBERO-MJX on one GPU, one step per device call (each well under the 600 s a call
+# may run). Run from the repository root on the device machine:
+#
+#   bash benchmarks/safelibero_gpu.sh STEP [LIMIT_S]
+#
+# STEP is smoke, a method (none, aegis, posthoc_trajectory, trajectory, trajectory_arm),
+# none_e5 or trajectory_e5 (the second execute count, openpi's LIBERO setting 5), or
+# status (print what the results file has). A method step runs that method's 32
+# scenarios (and for none/trajectory the 16 obstacle-free tasks) x 50 episodes, one pool
+# per suite (`--group suite`: the results are written after each suite, so a step that
+# runs out of time keeps its finished suites), with `--resume`: cells the results file
+# already has are skipped, so calling a step again continues it. LIMIT_S (default 500)
+# bounds the benchmark itself; the wheels' install has its own 120 s.
+#
+# The results live in benchmarks/results/safelibero_mjx.{json,md,png} (tracked files: copy
+# the returned ones back and commit them before the next call, so that it resumes from
+# them). Each call tars them into $OUT/safelibero_<STEP>.tar.gz.
+# Needs: Python 3.12 with jax; mujoco, mujoco-mjx, jaxopt, tqdm as wheels in .whl/.
+set -u
+step=${1:?usage: safelibero_gpu.sh STEP [LIMIT_S]}
+limit=${2:-500}
+slots=${SLOTS:-25}
+out=${OUT:-/tmp/out}
+mkdir -p "$out" benchmarks/results
+export PYTHONUNBUFFERED=1
+nvidia-smi -L || true
+if ! python3 -c "import mujoco.mjx, jaxopt, tqdm" 2>/dev/null; then
+  timeout 120 pip install -q --target /tmp/site .whl/*.whl 2>&1 | tail -3
+fi
+export PYTHONPATH=/tmp/site:$PWD
+# Equal-sized pools of a method (its suites) trace one program: compile it once per call,
+# and once per warm machine.
+export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
+export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
+run() {  # run METHOD EXECUTE [extra options]
+  local m=$1 e=$2
+  shift 2
+  timeout "$limit" python3 benchmarks/safelibero_mjx.py --methods "$m" --execute "$e" \
+    --episodes 50 --slots "$slots" --group suite --resume --no-progress \
+    --note "GPU, benchmarks/safelibero_gpu.sh $step" "$@" 2>&1 | grep -v "warp" | tail -20
+  echo "exit status ${PIPESTATUS[0]} (124: stopped at ${limit} s; call the step again)"
+}
+case "$step" in
+  smoke)
+    timeout "$limit" python3 benchmarks/safelibero_mjx.py --smoke --slots 2 --no-progress \
+      2>&1 | grep -v warp | tail -40
+    files=(safelibero_mjx_smoke.json safelibero_mjx_smoke.md safelibero_mjx_smoke.png)
+    ;;
+  none | aegis | posthoc_trajectory | trajectory | trajectory_arm)
+    run "$step" 8
+    files=(safelibero_mjx.json safelibero_mjx.md safelibero_mjx.png)
+    ;;
+  none_e5 | trajectory_e5)
+    run "${step%_e5}" 5
+    files=(safelibero_mjx.json safelibero_mjx.md safelibero_mjx.png)
+    ;;
+  status)
+    files=(safelibero_mjx.json safelibero_mjx.md safelibero_mjx.png)
+    ;;
+  *)
+    echo "unknown step $step" >&2
+    exit 2
+    ;;
+esac
+python3 - <<'PY'
+import json, pathlib
+p = pathlib.Path("benchmarks/results/safelibero_mjx.json")
+if p.exists():
+    d = json.loads(p.read_text())
+    cells = {}
+    for r in d["rows"]:
+        k = (r["method"], r["execute"])
+        cells[k] = cells.get(k, 0) + 1
+    print("cells done (method, execute):", cells, "of 32 (+16 obstacle-free for none/trajectory)")
+    for k, t in d.get("timings", {}).items():
+        print(f"  {k}: {t['seconds']:.0f} s, {t['episodes']} episodes")
+PY
+present=()
+for f in "${files[@]}"; do [ -f "benchmarks/results/$f" ] && present+=("$f"); done
+if [ ${#present[@]} -gt 0 ]; then
+  tar -czf "$out/safelibero_${step}.tar.gz" -C benchmarks/results "${present[@]}"
+  ls -l "$out"
+fi

@@ -1,0 +1,148 @@
+"""SafeLIBERO-MJX (`jaxsafe.bench.safelibero`): the reduced smoke run of all five methods
+in one compiled program, the table's structure, and the pieces it is built from (action
+box, AEGIS's rate, Wilson intervals, resume, scenario selection)."""
+
+import argparse
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxsafe.bench import safelibero as sl
+from jaxsafe.dynamics.normalize import QuantileNormalizer
+from jaxsafe.solvers import Status
+
+
+def test_aegis_rate_is_alpha_dt():
+    # dh/dt + alpha h >= 0 by forward Euler over one 20 Hz step: B_1 >= (1 - alpha dt) B_0.
+    assert sl.CONTROL_DT == 0.05 and sl.AEGIS_ALPHA == 10.0
+    assert math.isclose(1.0 - sl.AEGIS_GAMMA, 1.0 - sl.AEGIS_ALPHA * sl.CONTROL_DT)
+    assert math.isclose(sl.AEGIS_GAMMA, 0.5)
+
+
+def test_action_box_maps_inside_the_scene_box():
+    shipped = QuantileNormalizer([-1.0] * 3 + [-0.01] * 3 + [-1.0], [1.0] * 3 + [0.01] * 3 + [1.0])
+    np.testing.assert_allclose(sl.action_box(shipped), 1.0)
+    skewed = QuantileNormalizer([-0.5, -2.0, -1.0, 0, 0, 0, -1], [1.5, 1.0, 0.5, 1, 1, 1, 1])
+    b = np.asarray(sl.action_box(skewed))
+    x = jnp.zeros((2, 7)).at[0, :3].set(b).at[1, :3].set(-b)
+    a = np.asarray(skewed.unnormalize(x))[:, :3]
+    assert np.all(np.abs(a) <= 1.0 + 1e-6)
+    assert np.all(np.isclose(np.abs(a), 1.0).any(axis=0))  # the largest such box per axis
+    with pytest.raises(ValueError, match="normalised 0"):
+        sl.action_box(QuantileNormalizer([1.5] * 7, [3.0] * 7))
+
+
+def test_wilson_interval():
+    lo, hi = sl.wilson(0, 10)
+    assert lo == 0.0 and math.isclose(hi, 0.2775, abs_tol=1e-4)
+    lo, hi = sl.wilson(50, 100)
+    assert math.isclose(lo, 0.4038, abs_tol=1e-4) and math.isclose(hi, 0.5962, abs_tol=1e-4)
+    assert all(math.isnan(v) for v in sl.wilson(0, 0))
+
+
+def test_jobs_and_scenario_selection():
+    cells = sl.jobs("trajectory", ["goal_3_level_II", "goal_3_level_I"])
+    assert [(c.scenario, c.level) for c in cells] == [
+        ("goal_3_level_II", "II"),
+        ("goal_3_level_I", "I"),
+        ("goal_3_level_I", "free"),
+    ]
+    assert [c.level for c in sl.jobs("aegis", ["goal_3_level_II"], ["goal_3"])] == ["II"]
+    assert len(sl._select_scenarios("*")) == 32
+    level2 = sl._select_scenarios("*_level_II")
+    assert len(level2) == 16 and all(n.endswith("_level_II") for n in level2)
+    with pytest.raises(ValueError, match="no scenario"):
+        sl._select_scenarios("spatial_9_level_I")
+
+
+def test_resume_skips_finished_cells():
+    done = [
+        {
+            "method": m,
+            "scenario": c.scenario,
+            "level": c.level,
+            "execute": 8,
+            "episodes": 1,
+            "seed": 0,
+            "step_limit": 4,
+        }  # fmt: skip
+        for m in ("none", "aegis")
+        for c in sl.jobs(m, ["spatial_1_level_II"], ["spatial_1"])
+    ]
+    calls = []
+    rows, timings = sl.run(
+        None,
+        ("none", "aegis"),
+        ["spatial_1_level_II"],
+        1,
+        sl.Protocol(step_limit=4),
+        free_tasks=["spatial_1"],
+        done=done,
+        on_method=lambda *a: calls.append(a),
+    )
+    assert rows == done and timings == {} and calls == []  # nothing left to run
+
+
+def test_bench_cli_parses_the_options():
+    parser = argparse.ArgumentParser()
+    sl.add_arguments(parser)
+    args = parser.parse_args(["--smoke", "--methods", "none,aegis", "--resume"])
+    assert args.smoke and args.resume and args.methods == "none,aegis"
+
+
+@pytest.mark.slow
+def test_reduced_smoke_run_of_every_method(tmp_path):
+    """Every method on one level-II scene, one episode of 24 steps, plus the obstacle-free
+    cell of none and trajectory: one pool, one compiled program (`fused`). A d_safe of
+    0.08 m makes the barriers bind within the first chunks, so the guided methods must
+    correct (the spheres enclosing the obstacle start 0.06-0.12 m from the arm)."""
+    from jaxsafe.policies import trained
+
+    policy = trained.load_default()
+    protocol = sl.Protocol(step_limit=24, slots=1, d_safe=0.08)
+    written = []
+    rows, timings = sl.run(
+        policy,
+        sl.METHODS,
+        ["spatial_1_level_II"],
+        1,
+        protocol,
+        free_tasks=["spatial_1"],
+        fused=True,
+        progress=False,
+        on_method=lambda r, t: written.append(len(r)),
+    )
+    assert written == [7] and len(timings) == 1
+    by = {(r["method"], r["level"]): r for r in rows}
+    assert set(by) == {(m, "II") for m in sl.METHODS} | {("none", "free"), ("trajectory", "free")}
+    for r in rows:
+        assert r["episodes"] == 1 and 0 < r["ETS"] <= 24 and r["chunks"] == 3
+        assert r["TSR"] in (0.0, 1.0)
+        if r["level"] == "free":
+            assert r["CAR"] is None and r["min_clearance_arm"] is None
+        else:
+            assert r["CAR"] in (0.0, 1.0) and np.isfinite(r["min_clearance_arm"])
+    # Unguided: no correction, no status.
+    assert by[("none", "II")]["mean_correction_norm"] == 0.0
+    assert sum(by[("none", "II")]["statuses"].values()) == 0
+    # Trajectory methods: one executed correction per chunk, its status recorded.
+    for m in ("posthoc_trajectory", "trajectory", "trajectory_arm"):
+        r = by[(m, "II")]
+        assert sum(r["statuses"].values()) == r["executed_corrections"] == r["chunks"], m
+        assert set(r["statuses"]) == {s.name for s in Status}
+    # AEGIS: one correction per executed action.
+    r = by[("aegis", "II")]
+    assert r["executed_corrections"] == sum(r["statuses"].values()) == r["ETS"]
+    # The guided methods did correct in the obstacle scene.
+    for m in ("aegis", "posthoc_trajectory", "trajectory", "trajectory_arm"):
+        assert by[(m, "II")]["mean_correction_norm"] > 0, m
+        assert by[(m, "II")]["executed_corrections_active"] > 0, m
+    table = sl.table_md(rows, "smoke")
+    assert "| method | metric | Spatial | Goal | Object | Long | average |" in table
+    for m in sl.METHODS:
+        assert f"| {m} | CAR |" in table and f"| {m} | TSR |" in table
+    assert "Obstacle-free" in table
+    png = sl.plot(rows, tmp_path / "fig.png")
+    assert png.stat().st_size > 0
