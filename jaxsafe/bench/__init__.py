@@ -6,6 +6,7 @@ Modules (loaded on first use):
   demo         the point robot's demo (the paper's Figure 1): field, episodes, summary, plot
   train        training the tabletop policy: expert data, fitting, closed-loop rollouts
   sensitivity  gradients of outcome measures, (gamma, d_safe) sweeps, tuning, plots
+  safelibero   the SafeLIBERO-MJX benchmark: five methods on the 32 tabletop scenarios
 
 This layer may import every layer below it (core, policies, scenes); nothing below imports
 it (tests/test_layers.py).
@@ -14,7 +15,7 @@ it (tests/test_layers.py).
 import importlib
 from typing import Any
 
-_SUBMODULES = ("demo", "episodes", "pool", "sensitivity", "train")
+_SUBMODULES = ("demo", "episodes", "pool", "safelibero", "sensitivity", "train")
 __all__ = list(_SUBMODULES)
 
 
