@@ -13,22 +13,30 @@
 # already has are skipped, so calling a step again continues it. LIMIT_S (default 500)
 # bounds the benchmark itself; the wheels' install has its own 120 s.
 #
-# The results live in benchmarks/results/safelibero_mjx.{json,md,png} (tracked files: copy
-# the returned ones back and commit them before the next call, so that it resumes from
-# them). Each call tars them into $OUT/safelibero_<STEP>.tar.gz.
+# The results are written to build/safelibero/ (ignored, so a warm machine keeps it between
+# calls); a call that finds none there starts from benchmarks/results/safelibero_mjx.json
+# if the working tree has it (extract the last tarball there before calling on a fresh
+# machine). Each call tars them into $OUT/safelibero_<STEP>.tar.gz: extract it into
+# benchmarks/results/ here.
 # Needs: Python 3.12 with jax; mujoco, mujoco-mjx, jaxopt, tqdm as wheels in .whl/.
 set -u
 step=${1:?usage: safelibero_gpu.sh STEP [LIMIT_S]}
 limit=${2:-500}
 slots=${SLOTS:-25}
 out=${OUT:-/tmp/out}
-mkdir -p "$out" benchmarks/results
+res=build/safelibero
+mkdir -p "$out" "$res"
+for f in safelibero_mjx.json safelibero_mjx.md safelibero_mjx.png; do
+  if [ ! -f "$res/safelibero_mjx.json" ] && [ -f "benchmarks/results/$f" ]; then
+    cp "benchmarks/results/$f" "$res/"
+  fi
+done
 export PYTHONUNBUFFERED=1
 nvidia-smi -L || true
+export PYTHONPATH=/tmp/site:$PWD
 if ! python3 -c "import mujoco.mjx, jaxopt, tqdm" 2>/dev/null; then
   timeout 120 pip install -q --target /tmp/site .whl/*.whl 2>&1 | tail -3
 fi
-export PYTHONPATH=/tmp/site:$PWD
 # Equal-sized pools of a method (its suites) trace one program: compile it once per call,
 # and once per warm machine.
 export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
@@ -37,13 +45,14 @@ run() {  # run METHOD EXECUTE [extra options]
   local m=$1 e=$2
   shift 2
   timeout "$limit" python3 benchmarks/safelibero_mjx.py --methods "$m" --execute "$e" \
-    --episodes 50 --slots "$slots" --group suite --resume --no-progress \
+    --episodes 50 --slots "$slots" --group suite --resume --no-progress --out-dir "$res" \
     --note "GPU, benchmarks/safelibero_gpu.sh $step" "$@" 2>&1 | grep -v "warp" | tail -20
   echo "exit status ${PIPESTATUS[0]} (124: stopped at ${limit} s; call the step again)"
 }
 case "$step" in
   smoke)
     timeout "$limit" python3 benchmarks/safelibero_mjx.py --smoke --slots 2 --no-progress \
+      --out-dir "$res" \
       2>&1 | grep -v warp | tail -40
     files=(safelibero_mjx_smoke.json safelibero_mjx_smoke.md safelibero_mjx_smoke.png)
     ;;
@@ -65,7 +74,7 @@ case "$step" in
 esac
 python3 - <<'PY'
 import json, pathlib
-p = pathlib.Path("benchmarks/results/safelibero_mjx.json")
+p = pathlib.Path("build/safelibero/safelibero_mjx.json")
 if p.exists():
     d = json.loads(p.read_text())
     cells = {}
@@ -77,8 +86,8 @@ if p.exists():
         print(f"  {k}: {t['seconds']:.0f} s, {t['episodes']} episodes")
 PY
 present=()
-for f in "${files[@]}"; do [ -f "benchmarks/results/$f" ] && present+=("$f"); done
+for f in "${files[@]}"; do [ -f "$res/$f" ] && present+=("$f"); done
 if [ ${#present[@]} -gt 0 ]; then
-  tar -czf "$out/safelibero_${step}.tar.gz" -C benchmarks/results "${present[@]}"
+  tar -czf "$out/safelibero_${step}.tar.gz" -C "$res" "${present[@]}"
   ls -l "$out"
 fi
