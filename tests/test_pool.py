@@ -6,13 +6,16 @@ whatever the slot count and block; two processes under `jax.distributed` give th
 of one.
 
 On the MJX tabletop (the aware expert): an episode's outcome and every step of its state
-are bit for bit the same alone in a pool of one world and inside a larger pool of another
-scenario too, and on 1 and 4 (forced host) devices. Before the pool ran fixed-width
-groups, the same episode's joint positions differed by ~1e-8 after its first step between
-a pool of 2 worlds and one of 8 (XLA's CPU fast-math code for a vmapped program depends on
-its batch width), and the difference grew to ~5e-5 within 130 steps."""
+are bit for bit the same alone in a pool of one world and inside a larger pool with
+another scenario. Before the pool ran fixed-width groups, the same episode's joint
+positions differed by ~1e-8 after its first step between a pool of 2 worlds and one of 8
+(XLA's CPU fast-math code for a vmapped program depends on its batch width). On 1 and 4
+(forced host) devices the outcomes are the same; the trajectories are not bit for bit
+(XLA optimises the 4-partition program differently; `jaxsafe.bench.pool`'s docstring), so
+that test compares outcomes only."""
 
 import dataclasses
+import functools
 import hashlib
 import json
 import os
@@ -212,18 +215,29 @@ def _expert_segment(env, ctx, carry, episode):
     return jax.lax.scan(body, carry, None, length=50)
 
 
-def _expert_pools(devices=None) -> dict:
-    """The aware expert's episodes 0, 1 of `_SCENARIO` alone (one world) and beside
-    `_PARTNER` (four worlds), as `_table`s."""
+@functools.cache
+def _env(name: str):
     import jaxsafe.scenes as scenes
 
-    env = scenes.make(_SCENARIO)
-    kw = dict(keep_rows=True, progress=False, devices=devices)
-    alone = pool.run([env], _EPISODES, _expert_begin, _expert_segment, slots=1, **kw)
-    mixed = pool.run(
-        [env, scenes.make(_PARTNER)], _EPISODES, _expert_begin, _expert_segment, slots=2, **kw
+    return scenes.make(name)
+
+
+def _expert_pool(alone: bool) -> dict:
+    """The aware expert's episodes 0, 1 of `_SCENARIO` alone (one world) or beside
+    `_PARTNER` (four worlds), as a `_table`."""
+    # One env object as the first of both pools: the pool's compiled groups are cached by
+    # it, so both pools share one compilation.
+    envs = [_env(_SCENARIO)] if alone else [_env(_SCENARIO), _env(_PARTNER)]
+    out = pool.run(
+        envs,
+        _EPISODES,
+        _expert_begin,
+        _expert_segment,
+        slots=1 if alone else 2,
+        keep_rows=True,
+        progress=False,
     )
-    return {"alone": _table(*alone), "mixed": _table(*mixed)}
+    return _table(*out)
 
 
 _DEVICES_WORKER = """
@@ -234,13 +248,13 @@ import jax
 jax.config.update("jax_numpy_rank_promotion", "raise")
 assert jax.local_device_count() == 4, jax.local_devices()
 import test_pool
-print("TABLE", json.dumps(test_pool._expert_pools()["mixed"]))
+print("TABLE", json.dumps(test_pool._expert_pool(alone=False)))
 """
 
 
 @pytest.fixture(scope="module")
 def expert_pools():
-    return _expert_pools()
+    return {"alone": _expert_pool(alone=True), "mixed": _expert_pool(alone=False)}
 
 
 @pytest.mark.slow
@@ -249,7 +263,7 @@ def test_an_episode_does_not_depend_on_its_pool(expert_pools):
     for f in pool.OUTCOMES:
         assert alone["outcomes"][f][0] == mixed["outcomes"][f][0], f
     assert min(alone["outcomes"]["steps"][0]) > 100  # real episodes, not an early stop
-    for e in range(_EPISODES):  # every step's joint positions, bit for bit
+    for e in range(_EPISODES):  # every step's joint positions and fingers, bit for bit
         assert alone["rows"][f"0,{e}"] == mixed["rows"][f"0,{e}"], e
 
 
@@ -257,5 +271,6 @@ def test_an_episode_does_not_depend_on_its_pool(expert_pools):
 def test_four_devices_give_the_outcomes_of_one(expert_pools):
     flags = "--xla_force_host_platform_device_count=4 --xla_cpu_multi_thread_eigen=false"
     proc = _python(_DEVICES_WORKER, {"XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"})
-    four = json.loads(_finish(proc, 600).split("TABLE ", 1)[1])
-    assert four == expert_pools["mixed"]
+    four = json.loads(_finish(proc, 900).split("TABLE ", 1)[1])
+    assert four["outcomes"] == expert_pools["mixed"]["outcomes"]
+    assert sorted(four["rows"]) == sorted(expert_pools["mixed"]["rows"])  # every episode

@@ -10,21 +10,37 @@ steps), then each world whose episode ended takes the next episode from a queue 
 per episode and the long episodes do not all finish last. Any world can run any scenario:
 the scenarios' model arrays and params are gathered per world.
 
-Reproducibility: an episode's outcome is a function of its (scenario, episode), of `begin`
-and `segment`, of `block` and of the backend, and of nothing else: not of the other
-scenarios or episodes in the pool, `slots`, the number of devices or of processes. The
-compiled programs always take one group of `block` worlds per device (G = devices x block
-worlds, sharded one block per device with `jax.shard_map` over a `Mesh` of the world axis),
-whatever the pool's size; a pool of W worlds runs ceil(W / G) groups through the same
-executables, and a group whose worlds have all finished is not run. This matters because
-XLA compiles a vmapped program differently for different batch widths: with XLA's CPU
-fast-math flags (`jaxsafe.configure_cpu`) the aware expert's spatial_4 level II episodes
-had joint positions ~1e-8 apart after their first control step in a pool of 2 worlds and
-in one of 8, and ~5e-5 apart after 130 steps; in an episode that passes close to a grasp
-radius or to the 1 mm collision threshold that flips the outcome (such episodes scored
-8/10 in one pool and 10/10 alone). The default `block` is 1 on the CPU (MJX gains
-little from vmapping there) and `_GPU_BLOCK` on accelerators; results are comparable
-only between runs with the same block.
+Reproducibility: an episode's arithmetic is a function of its (scenario, episode), of
+`begin` and `segment`, of `block`, of the number of local devices D and of the backend,
+and of nothing else: not of the other scenarios or episodes in the pool, `slots`, or the
+number of processes. The compiled programs always take one group of `block` worlds per
+device (G = D x B worlds, sharded one block per device with `jax.shard_map` over a `Mesh`
+of the world axis), whatever the pool's size; a pool of W worlds runs ceil(W / G) groups
+through the same executables, and a group whose worlds have all finished is not run.
+
+Why: XLA compiles a vmapped program differently for different batch widths, and with
+XLA's CPU fast-math flags (`jaxsafe.configure_cpu`, which allow reassociation) a different
+compilation gives different float32 bits. When the pool vmapped all its worlds in one call,
+the aware expert's spatial_4 level II episodes had joint positions ~1e-8 apart after their
+first control step in a pool of 2 worlds and in one of 8 (a float-level difference, not a
+structural one: the same states, the same waypoints, the same step counts), ~5e-5 apart
+after 130 steps, and that flipped episodes near a threshold: episode 24 collided in a pool
+of 1 world and not in one of 8, the scenario alone in both. With fixed groups an episode
+is bit for bit the same alone and in a mixed pool of another size (`tests/test_pool.py`).
+
+Device count: a D-device program is compiled with `num_partitions=D`, and XLA's CPU
+pipeline then optimises the per-device code differently (the expert's segment: 59,830
+lines of optimised HLO on 1 device, 53,264 on 4), so trajectories on 1 and 4 devices
+differ by ~1e-8 from the first step (5e-5 at most over an episode). The test episodes'
+outcomes agree exactly, but an episode that passes within that margin of a threshold can
+end differently: compare results across device counts with that in mind. Processes add
+nothing: each runs the program of its own D local devices, so P processes of D devices
+give the bits of one process of D devices.
+
+The default `block` is 1 on the CPU (vmapping MJX gains little there, docs/scenes.md) and
+`_GPU_BLOCK` on accelerators, where a block's worlds share kernels but no arithmetic
+(whether a world's bits also do not depend on its lane there was not checked); results
+are comparable only between runs with the same block.
 
 Notation:
   S        scenarios (envs sharing one compiled program, e.g. `jaxsafe.scenes.make`)
@@ -85,9 +101,7 @@ def init_distributed(
 ) -> None:
     """`jax.distributed.initialize` (arguments as there; None lets JAX detect a cluster),
     unless this process is already initialised. Call it before any other JAX work."""
-    from jax._src import distributed as _dist  # the public module has no "is initialised"
-
-    if _dist.global_state.client is not None:
+    if jax.distributed.is_initialized():
         return
     jax.distributed.initialize(coordinator_address, num_processes, process_id, **kwargs)
 
@@ -132,8 +146,12 @@ def _programs(base, begin, segment, has_context, keep_rows, devices, block):
 
     def per_device(f):
         # shard_map: each device runs f vmapped over its own B worlds, the same program
-        # whatever the device count (no partitioner rewriting of MJX's gathers).
-        local = jax.shard_map(jax.vmap(f), mesh=mesh, in_specs=P(_AXIS), out_specs=P(_AXIS))
+        # whatever the device count (no partitioner rewriting of MJX's gathers). No
+        # varying-axes check: the worlds never communicate, and MJX's solver has lax.cond
+        # branches whose outputs the check would need annotated.
+        local = jax.shard_map(
+            jax.vmap(f), mesh=mesh, in_specs=P(_AXIS), out_specs=P(_AXIS), check_vma=False
+        )
         return jax.jit(local, in_shardings=sharding, out_shardings=sharding)
 
     programs = (per_device(begin_one), per_device(segment_one), per_device(_select_one))
