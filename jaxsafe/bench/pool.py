@@ -115,15 +115,6 @@ def _host_stack(trees):
     return jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *trees)
 
 
-def _select(mask, new, old):
-    """Per world: `new` where mask (W,), else `old` (pytrees with leading axis W)."""
-
-    def pick(n, o):
-        return jnp.where(mask.reshape(mask.shape + (1,) * (n.ndim - 1)), n, o)
-
-    return jax.tree.map(pick, new, old)
-
-
 def _programs(base, begin, segment, has_context, keep_rows, devices, block):
     """(begin_fn, segment_fn, select_fn, sharding) over one group of G worlds, cached
     across calls so that pools of any composition share the executables."""
@@ -162,6 +153,7 @@ def _programs(base, begin, segment, has_context, keep_rows, devices, block):
 
 
 def _select_one(mask, new, old):
+    """One world: `new` if mask () else `old` (a restarted world's fresh carry)."""
     return jax.tree.map(lambda n, o: jnp.where(mask, n, o), new, old)
 
 
@@ -193,8 +185,9 @@ def run(
         groups; any world runs any scenario). Outcomes do not depend on it.
       keep_rows: collect the live rows of every episode (else rows are dropped on device).
       progress: a tqdm bar over episodes (process 0's share when distributed).
-      block: B, worlds per device in one compiled call (default `default_block`); the
-        only pool setting the outcomes depend on (module docstring).
+      block: B, worlds per device in one compiled call (default `default_block`); with
+        the device count, the only pool settings an episode's arithmetic depends on
+        (module docstring).
       devices: the local devices to shard the worlds over (default: all local devices).
       distributed: split the job queue over the processes of `jax.distributed` (every
         process calls `run` alike) and gather the results in every process.
