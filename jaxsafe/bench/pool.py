@@ -29,9 +29,10 @@ of 1 world and not in one of 8, the scenario alone in both. With fixed groups an
 is bit for bit the same alone and in a mixed pool of another size (`tests/test_pool.py`).
 
 Device count: a D-device program is compiled with `num_partitions=D`, and XLA's CPU
-pipeline then optimises the per-device code differently (the expert's segment: 59,830
-lines of optimised HLO on 1 device, 53,264 on 4), so trajectories on 1 and 4 devices
-differ by ~1e-8 from the first step (5e-5 at most over an episode). The test episodes'
+pipeline then fuses the per-device code differently (the expert's segment, same shapes
+per device: 1,408 fusions in the optimised HLO on 1 device, 1,390 on 4; LLVM reassociates
+within each fused kernel), so trajectories on 1 and 4 devices differ by ~1e-8 from the
+first step (5e-5 at most over an episode). The test episodes'
 outcomes agree exactly, but an episode that passes within that margin of a threshold can
 end differently: compare results across device counts with that in mind. Processes add
 nothing: each runs the program of its own D local devices, so P processes of D devices
