@@ -22,6 +22,7 @@ import os
 import socket
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 from typing import NamedTuple
 
@@ -122,26 +123,30 @@ def test_rows_are_dropped_unless_kept():
 
 
 def _python(code: str, env_extra: dict) -> subprocess.Popen:
+    """`python -c code` with tests/ on the path; output to files (a pipe that nobody reads
+    while the parent computes could fill and stall the worker)."""
     env = {**os.environ, **env_extra, "PYTHONPATH": str(_HERE)}
-    return subprocess.Popen(
-        [sys.executable, "-c", code],
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        cwd=str(_HERE.parent),
+    out, err = tempfile.TemporaryFile("w+"), tempfile.TemporaryFile("w+")
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code], env=env, stdout=out, stderr=err, cwd=str(_HERE.parent)
     )
+    proc.files = (out, err)
+    return proc
 
 
 def _finish(proc: subprocess.Popen, timeout: float) -> str:
+    """The worker's stdout, once it exited successfully within `timeout` seconds."""
     try:
-        out, err = proc.communicate(timeout=timeout)
+        proc.wait(timeout=timeout)
     except subprocess.TimeoutExpired:
         proc.kill()
-        out, err = proc.communicate()
-        raise AssertionError(f"worker timed out; stderr:\n{err[-3000:]}") from None
-    assert proc.returncode == 0, f"worker failed ({proc.returncode}); stderr:\n{err[-3000:]}"
-    return out
+        proc.wait()
+    out, err = proc.files
+    out.seek(0)
+    err.seek(0)
+    text, errors = out.read(), err.read()[-3000:]
+    assert proc.returncode == 0, f"worker failed or timed out ({proc.returncode}):\n{errors}"
+    return text
 
 
 def _table(out, rows) -> dict:
@@ -254,7 +259,20 @@ print("TABLE", json.dumps(test_pool._expert_pool(alone=False)))
 
 @pytest.fixture(scope="module")
 def expert_pools():
-    return {"alone": _expert_pool(alone=True), "mixed": _expert_pool(alone=False)}
+    """The in-process pools, with the 4-device worker running beside them (its compilation
+    takes the machine's other core instead of adding to the test's time)."""
+    flags = "--xla_force_host_platform_device_count=4 --xla_cpu_multi_thread_eigen=false"
+    four = _python(_DEVICES_WORKER, {"XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"})
+    try:
+        yield {
+            "alone": _expert_pool(alone=True),
+            "mixed": _expert_pool(alone=False),
+            "four_devices": four,
+        }
+    finally:
+        if four.poll() is None:
+            four.kill()
+            four.wait()
 
 
 @pytest.mark.slow
@@ -269,8 +287,6 @@ def test_an_episode_does_not_depend_on_its_pool(expert_pools):
 
 @pytest.mark.slow
 def test_four_devices_give_the_outcomes_of_one(expert_pools):
-    flags = "--xla_force_host_platform_device_count=4 --xla_cpu_multi_thread_eigen=false"
-    proc = _python(_DEVICES_WORKER, {"XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"})
-    four = json.loads(_finish(proc, 900).split("TABLE ", 1)[1])
+    four = json.loads(_finish(expert_pools["four_devices"], 900).split("TABLE ", 1)[1])
     assert four["outcomes"] == expert_pools["mixed"]["outcomes"]
     assert sorted(four["rows"]) == sorted(expert_pools["mixed"]["rows"])  # every episode
