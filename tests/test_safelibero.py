@@ -138,6 +138,9 @@ def test_reduced_smoke_run_of_every_method(tmp_path):
     # The guided methods did correct in the obstacle scene.
     for m in ("aegis", "posthoc_trajectory", "trajectory", "trajectory_arm"):
         assert by[(m, "II")]["mean_correction_norm"] > 0, m
+    # Where the executed correction is the only one, it moved the chunk (the trajectory
+    # methods' guidance may leave their last step nothing to do).
+    for m in ("aegis", "posthoc_trajectory"):
         assert by[(m, "II")]["executed_corrections_active"] > 0, m
     table = sl.table_md(rows, "smoke")
     assert "| method | metric | Spatial | Goal | Object | Long | average |" in table

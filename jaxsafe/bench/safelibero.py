@@ -115,6 +115,7 @@ EPISODE_FIELDS = (
     "chunks",
     "clearance_ee",
     "clearance_arm",
+    "clearance_nonfinite",
     "correction_norm",
     "corrections",
     "corrections_active",
@@ -268,7 +269,7 @@ def _episode_fns(policy, methods: Sequence[str], protocol: Protocol):
     has_aegis = "aegis" in methods
 
     def clip(chunk):
-        return chunk.at[:, :3].set(jnp.clip(chunk[:, :3], -bound, bound))
+        return chunk.at[:, :3].set(jnp.clip(chunk[:, :3], -bound[None, :], bound[None, :]))
 
     def draw_with(method):
         """`(env, state, obs, key) -> (chunk (H, d), ||delta|| (N,), statuses (N,))`."""
@@ -332,7 +333,11 @@ def _episode_fns(policy, methods: Sequence[str], protocol: Protocol):
             return s, (_clearances(env, s, config), size, counts, active)
 
         state, ((ce, ca), size, counts, active) = jax.lax.scan(act, state, actions)
-        return state, jnp.min(ce), jnp.min(ca), jnp.sum(size), counts.sum(0), active.sum()
+        # Steps whose clearance is not finite (a non-finite scene state) are counted, not
+        # allowed to hide every other step's clearance.
+        bad = jnp.sum(~jnp.isfinite(ce) | ~jnp.isfinite(ca)).astype(jnp.int32)
+        clear = (jnp.nanmin(jnp.where(jnp.isfinite(x), x, jnp.nan)) for x in (ce, ca))
+        return (state, *clear, jnp.sum(size), counts.sum(0), active.sum(), bad)
 
     def segment(env, ctx, carry, episode):
         task, _, which = ctx
@@ -351,7 +356,7 @@ def _episode_fns(policy, methods: Sequence[str], protocol: Protocol):
                 chunk, norms, statuses = (jnp.stack([o[k] for o in outs])[which] for k in range(3))
             is_aegis = jnp.asarray([m == "aegis" for m in methods])[which]
             guided = jnp.asarray([_SAMPLE_METHOD[m] != "none" for m in methods])[which]
-            state, ce, ca, size, counts, active = execute_chunk(
+            state, ce, ca, size, counts, active, bad = execute_chunk(
                 env, state, clip(chunk)[:execute], is_aegis
             )
             gi = guided.astype(jnp.int32)
@@ -359,6 +364,7 @@ def _episode_fns(policy, methods: Sequence[str], protocol: Protocol):
                 "live": live,
                 "clearance_ee": ce,
                 "clearance_arm": ca,
+                "clearance_nonfinite": bad,
                 # trajectory methods: every Euler step's ||delta||; aegis: every action's
                 "correction_norm": jnp.where(guided, jnp.sum(norms), size),
                 "corrections": jnp.where(is_aegis, jnp.sum(counts), gi),
@@ -426,13 +432,14 @@ def run_cells(
     out["chunks"] = np.zeros((s, e), np.int32)
     for f in ("clearance_ee", "clearance_arm", "correction_norm"):
         out[f] = np.full((s, e), np.nan)
-    for f in ("corrections", "corrections_active"):
+    for f in ("corrections", "corrections_active", "clearance_nonfinite"):
         out[f] = np.zeros((s, e), np.int32)
     out["status_counts"] = np.zeros((s, e, _N_STATUS), np.int32)
     for (i, j), r in rows.items():
         out["chunks"][i, j] = r["live"].sum()
-        out["clearance_ee"][i, j] = r["clearance_ee"].min(initial=np.inf)
-        out["clearance_arm"][i, j] = r["clearance_arm"].min(initial=np.inf)
+        out["clearance_ee"][i, j] = np.nanmin(r["clearance_ee"], initial=np.inf)
+        out["clearance_arm"][i, j] = np.nanmin(r["clearance_arm"], initial=np.inf)
+        out["clearance_nonfinite"][i, j] = r["clearance_nonfinite"].sum()
         out["correction_norm"][i, j] = r["correction_norm"].sum()
         out["corrections"][i, j] = r["corrections"].sum()
         out["corrections_active"][i, j] = r["corrections_active"].sum()
@@ -478,6 +485,7 @@ def _cell_row(method: str, cell: Job, ep: dict, i: int, seconds_per_chunk: float
         "min_clearance_ee": None if free else float(np.min(ep["clearance_ee"][i])),
         "min_clearance_arm": None if free else float(np.min(ep["clearance_arm"][i])),
         "mean_min_clearance_arm": None if free else float(np.mean(ep["clearance_arm"][i])),
+        "nonfinite_clearance_steps": int(ep["clearance_nonfinite"][i].sum()),
         "robot_contact_rate": None if free else float(ep["robot_contact"][i].mean()),
         "mean_correction_norm": float(ep["correction_norm"][i].sum() / max(chunks, 1)),
         "executed_corrections": corrections,
