@@ -122,13 +122,13 @@ def test_rows_are_dropped_unless_kept():
 # ----------------------------------------------------------------------------- subprocesses
 
 
-def _python(code: str, env_extra: dict) -> subprocess.Popen:
-    """`python -c code` with tests/ on the path; output to files (a pipe that nobody reads
-    while the parent computes could fill and stall the worker)."""
+def _python(code: str, env_extra: dict, *args: str) -> subprocess.Popen:
+    """`python -c code args...` with tests/ on the path; output to files (a pipe that
+    nobody reads while the parent computes could fill and stall the worker)."""
     env = {**os.environ, **env_extra, "PYTHONPATH": str(_HERE)}
     out, err = tempfile.TemporaryFile("w+"), tempfile.TemporaryFile("w+")
     proc = subprocess.Popen(
-        [sys.executable, "-c", code], env=env, stdout=out, stderr=err, cwd=str(_HERE.parent)
+        [sys.executable, "-c", code, *args], env=env, stdout=out, stderr=err, cwd=str(_HERE.parent)
     )
     proc.files = (out, err)
     return proc
@@ -179,10 +179,9 @@ def _free_port() -> int:
 
 
 def test_two_processes_give_the_table_of_one():
-    port = _free_port()
-    code = _DISTRIBUTED_WORKER.replace("sys.argv[1]", str(port))
+    port = str(_free_port())
     flags = {"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false", "JAX_PLATFORMS": "cpu"}
-    procs = [_python(code.replace("sys.argv[2]", str(p)), flags) for p in range(2)]
+    procs = [_python(_DISTRIBUTED_WORKER, flags, port, str(p)) for p in range(2)]
     outs = [_finish(p, 120) for p in procs]
     tables = [json.loads(o.split("TABLE ", 1)[1]) for o in outs]
     want = _table(*_counter_pool(slots=1))
