@@ -1,10 +1,28 @@
-"""Strict JAX for the whole suite (as equinox's tests do), a float64 fixture, and XLA's CPU
-flags for the suite (`jaxsafe.configure_cpu`: fast math with NaN/inf honoured, so MJX tests
-run at a usable speed, and Eigen's single-threaded pool, which avoids the hang of vmapped
-programs in docs/cpu.md); they must be set before JAX starts a backend, hence here, before
-any test runs. Importing jaxsafe itself sets nothing (tests/test_layers.py checks it)."""
+"""Strict JAX for the whole suite (as equinox's tests do), a float64 fixture, XLA's CPU
+flags, and one compilation cache for the run.
 
-import jaxsafe
+- XLA's CPU flags (`jaxsafe.configure_cpu`: fast math with NaN/inf honoured, so MJX tests
+  run at a usable speed, and Eigen's single-threaded pool, which avoids the hang of
+  vmapped programs in docs/cpu.md) must be set before JAX starts a backend, hence here,
+  before any test runs. Importing jaxsafe itself sets nothing (tests/test_layers.py
+  checks it).
+- JAX's persistent compilation cache in a directory made for this run (removed at its
+  end): the xdist workers, the notebooks' kernels and the tests' subprocesses inherit it
+  through `JAX_COMPILATION_CACHE_DIR`, so a program that several of them compile (the
+  same HLO, flags and JAX version) is compiled once. Compilation dominates this suite's
+  time on the CPU. A cache directory the user set already is used as it is.
+"""
+
+import os
+import shutil
+import tempfile
+
+_OWN_CACHE = "JAXSAFE_TEST_OWNS_JAX_CACHE"
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="jaxsafe-tests-jit-")
+    os.environ[_OWN_CACHE] = os.environ["JAX_COMPILATION_CACHE_DIR"]
+
+import jaxsafe  # noqa: E402
 
 jaxsafe.configure_cpu()
 
@@ -12,6 +30,14 @@ import jax  # noqa: E402
 import pytest  # noqa: E402
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
+
+
+def pytest_unconfigure(config):
+    """The process that made the cache directory (the xdist controller, or the only
+    process) removes it; workers leave it to that process."""
+    own = os.environ.get(_OWN_CACHE)
+    if own and not hasattr(config, "workerinput"):
+        shutil.rmtree(own, ignore_errors=True)
 
 
 @pytest.fixture
