@@ -10,7 +10,7 @@
 # scenarios (and for none/trajectory the 16 obstacle-free tasks) x 50 episodes, one pool
 # per suite (`--group suite`: the results are written after each suite, so a step that
 # runs out of time keeps its finished suites), with `--resume`: cells the results file
-# already has are skipped, so calling a step again continues it. LIMIT_S (default 500)
+# already has are skipped, so calling a step again continues it. LIMIT_S (default 420)
 # bounds the benchmark itself; the wheels' install has its own 120 s.
 #
 # The results are written to build/safelibero/ (ignored, so a warm machine keeps it between
@@ -21,7 +21,7 @@
 # Needs: Python 3.12 with jax; mujoco, mujoco-mjx, jaxopt, tqdm as wheels in .whl/.
 set -u
 step=${1:?usage: safelibero_gpu.sh STEP [LIMIT_S]}
-limit=${2:-500}
+limit=${2:-420}
 slots=${SLOTS:-25}
 out=${OUT:-/tmp/out}
 res=build/safelibero
