@@ -35,8 +35,8 @@ _SUBMODULES = (
     "suites",
 )
 
-__all__ = [
-    *_SUBMODULES,
+# The environment's main names (env.py's `__all__` starts with them).
+ENV_NAMES = (
     "Item",
     "Fixture",
     "Goal",
@@ -49,7 +49,9 @@ __all__ = [
     "GRASP_RADIUS",
     "ITEMS",
     "FIXTURES",
-]
+)
+
+__all__ = [*_SUBMODULES, *ENV_NAMES]
 
 
 def __getattr__(name: str) -> Any:

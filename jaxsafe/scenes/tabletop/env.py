@@ -54,8 +54,8 @@ from mujoco import mjx
 from jaxsafe import geometry
 from jaxsafe.dynamics import mjx as mjx_dynamics
 from jaxsafe.dynamics.normalize import IdentityNormalizer
+from jaxsafe.scenes.tabletop import ENV_NAMES, panda, suites
 from jaxsafe.scenes.tabletop import controller as ctl
-from jaxsafe.scenes.tabletop import panda, suites
 from jaxsafe.scenes.tabletop.layout import (
     DRAWER_TRAVEL,
     PARK,
@@ -72,35 +72,24 @@ from jaxsafe.scenes.tabletop.layout import (
 from jaxsafe.scenes.tabletop.mjcf import (
     _DRAWER_FLOOR,
     _DRAWER_HALF,
-    FIXTURES,
+    FIXTURES,  # noqa: F401 (re-exported: ENV_NAMES)
     IN,
     IN_DRAWER,
-    ITEMS,
+    ITEMS,  # noqa: F401 (re-exported: ENV_NAMES)
     N_FIX,
     N_GOAL,
     N_OBJ,
     ON,
     RIGHT_OF,
-    Fixture,
-    Goal,
-    Item,
+    Fixture,  # noqa: F401 (re-exported: ENV_NAMES)
+    Goal,  # noqa: F401 (re-exported: ENV_NAMES)
+    Item,  # noqa: F401 (re-exported: ENV_NAMES)
     TaskSpec,
     scene_mjcf,
 )
 
 __all__ = [
-    "Item",
-    "Fixture",
-    "Goal",
-    "TaskSpec",
-    "State",
-    "Tabletop",
-    "PandaArm",
-    "build",
-    "COLLISION_THRESHOLD",
-    "GRASP_RADIUS",
-    "ITEMS",
-    "FIXTURES",
+    *ENV_NAMES,
     "Params",
     "DRAWER_TRAVEL",
     "PARK",
