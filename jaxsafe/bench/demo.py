@@ -24,6 +24,7 @@ __all__ = [
     "DEMO_SOLVER_OPTIONS",
     "GUIDE_ITERS",
     "point_robot_policy",
+    "draw_chunk",
     "Episodes",
     "episode",
     "run_episodes",
@@ -81,6 +82,38 @@ class Episodes(NamedTuple):
     min_clearance: jax.Array  # (E,) metres, min signed distance robot disk to box
 
 
+def draw_chunk(
+    scene,
+    policy,
+    key,
+    pos,
+    goal,
+    obstacles,
+    config,
+    method,
+    solver_options,
+    guide_iters,
+    return_trace=False,
+) -> sampler.Sample:
+    """One chunk of the point robot's replan at `pos` (3,) towards `goal` (3,), metres:
+    `jaxsafe.sample` with the scene's horizon, 3-D actions and planar predictor."""
+    return sampler.sample(
+        policy,
+        key,
+        (pos, goal),
+        pos,
+        obstacles,
+        config,
+        scene.predictor,
+        method=method,
+        horizon=scene.horizon,
+        action_dim=3,
+        return_trace=return_trace,
+        solver_options=solver_options,
+        guide_iters=guide_iters,
+    )
+
+
 def episode(key, scene, config, method, solver_options, guide_iters):
     """One receding-horizon episode of the scene: (path (T+1, 2), collided, reached, steps,
     path length, min clearance), as `Episodes` holds them per episode."""
@@ -91,21 +124,10 @@ def episode(key, scene, config, method, solver_options, guide_iters):
     n_replans = math.ceil(scene.step_limit / scene.execute)
 
     def plan(pos, key):
-        chunk = sampler.sample(
-            policy,
-            key,
-            (pos, goal),
-            pos,
-            obstacles,
-            config,
-            predictor,
-            method=method,
-            horizon=scene.horizon,
-            action_dim=3,
-            solver_options=solver_options,
-            guide_iters=guide_iters,
-        ).actions
-        return chunk, ()
+        s = draw_chunk(
+            scene, policy, key, pos, goal, obstacles, config, method, solver_options, guide_iters
+        )
+        return s.actions, ()
 
     def act(pos, a):
         if method == "single_step":  # AEGIS: filter the action where it is executed

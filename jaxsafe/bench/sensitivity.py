@@ -278,20 +278,8 @@ def episode_measures(
     start = jnp.asarray([*scene.start, 0.0], dtype)
 
     def plan(pos, key):
-        s = sampler.sample(
-            policy,
-            key,
-            (pos, goal),
-            pos,
-            obstacles,
-            config,
-            predictor,
-            method=method,
-            horizon=scene.horizon,
-            action_dim=3,
-            return_trace=True,
-            solver_options=options,
-            guide_iters=guide_iters,
+        s = demo.draw_chunk(
+            scene, policy, key, pos, goal, obstacles, config, method, options, guide_iters, True
         )
         distances = _distances(predictor(s.actions, pos), obstacles, config)
         corr = correction_sq(s.trace, policy, (pos, goal))
