@@ -94,6 +94,7 @@ def draw_chunk(
     solver_options,
     guide_iters,
     return_trace=False,
+    num_steps=10,
 ) -> sampler.Sample:
     """One chunk of the point robot's replan at `pos` (3,) towards `goal` (3,), metres:
     `jaxsafe.sample` with the scene's horizon, 3-D actions and planar predictor."""
@@ -106,6 +107,7 @@ def draw_chunk(
         config,
         scene.predictor,
         method=method,
+        num_steps=num_steps,
         horizon=scene.horizon,
         action_dim=3,
         return_trace=return_trace,

@@ -205,21 +205,19 @@ def sampler_measures(
     dtype = params.gamma.dtype
     pos = jnp.asarray([*p0, 0.0], dtype)
     goal = jnp.asarray([*scene.goal, 0.0], dtype)
-    s = sampler.sample(
+    s = demo.draw_chunk(
+        scene,
         policy,
         key,
-        (pos, goal),
         pos,
+        goal,
         obstacles,
         config,
-        scene.predictor,
-        method=method,
-        num_steps=num_steps,
-        horizon=scene.horizon,
-        action_dim=3,
-        return_trace=True,
-        solver_options=options,
-        guide_iters=guide_iters,
+        method,
+        options,
+        guide_iters,
+        True,
+        num_steps,
     )
     path = scene.predictor(s.actions, pos)
     progress = jnp.linalg.norm(goal - pos) - jnp.linalg.norm(goal - path[-1])
