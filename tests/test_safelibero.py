@@ -1,6 +1,13 @@
-"""SafeLIBERO-MJX (`jaxsafe.bench.safelibero`): the reduced smoke run of all five methods
-in one compiled program, the table's structure, and the pieces it is built from (action
-box, AEGIS's rate, Wilson intervals, resume, scenario selection)."""
+"""SafeLIBERO-MJX (`jaxsafe.bench.safelibero`): a reduced smoke run, the table's structure,
+and the pieces it is built from (action box, AEGIS's rate, Wilson intervals, resume,
+scenario selection).
+
+The suite's smoke run takes the two methods whose program compiles in minutes on a 2-core
+CPU (unguided, and AEGIS's per-action filter). The run of all five methods in one
+program, the `--smoke` preset's shape, compiled for over 30 minutes here (the MJX arm
+predictor inside the guided sampler inside the MJX scene): it is marked `full_smoke`,
+left out of the default run (pyproject's addopts), and run with `pytest -m full_smoke`
+or `jaxsafe bench --smoke` on a machine that affords it."""
 
 import argparse
 import math
@@ -93,6 +100,46 @@ def test_bench_cli_parses_the_options():
 
 
 @pytest.mark.slow
+def test_smoke_run_of_the_unguided_and_filtered_methods(tmp_path):
+    """none and aegis on one level-II scene, one episode of 16 steps, plus none's
+    obstacle-free cell: one pool, one compiled program. A d_safe of 0.08 m makes the
+    barriers bind within the first steps (the spheres enclosing the obstacle start
+    0.06-0.12 m from the arm), so the filter must correct some executed action."""
+    from jaxsafe.policies import trained
+
+    methods = ("none", "aegis")
+    protocol = sl.Protocol(step_limit=16, slots=1, d_safe=0.08)
+    rows, timings = sl.run(
+        trained.load_default(),
+        methods,
+        ["spatial_1_level_II"],
+        1,
+        protocol,
+        free_tasks=["spatial_1"],
+        fused=True,
+        progress=False,
+    )
+    assert len(timings) == 1
+    by = {(r["method"], r["level"]): r for r in rows}
+    assert set(by) == {("none", "II"), ("aegis", "II"), ("none", "free")}
+    for r in rows:
+        assert r["episodes"] == 1 and 0 < r["ETS"] <= 16 and r["TSR"] in (0.0, 1.0)
+    assert by[("none", "II")]["mean_correction_norm"] == 0.0
+    assert sum(by[("none", "II")]["statuses"].values()) == 0
+    r = by[("aegis", "II")]
+    assert r["executed_corrections"] == sum(r["statuses"].values()) == r["ETS"]
+    assert set(r["statuses"]) == {s.name for s in Status}
+    assert r["executed_corrections_active"] > 0
+    table = sl.table_md(rows, "smoke")
+    assert "| method | metric | Spatial | Goal | Object | Long | average |" in table
+    for m in methods:
+        assert f"| {m} | CAR |" in table and f"| {m} | TSR |" in table
+    png = sl.plot(rows, tmp_path / "fig.png")
+    assert png.stat().st_size > 0
+
+
+@pytest.mark.slow
+@pytest.mark.full_smoke
 def test_reduced_smoke_run_of_every_method(tmp_path):
     """Every method on one level-II scene, one episode of 24 steps, plus the obstacle-free
     cell of none and trajectory: one pool, one compiled program (`fused`). A d_safe of
