@@ -4,8 +4,9 @@ scenario selection).
 
 The suite's smoke run takes the two methods whose program compiles in minutes on a 2-core
 CPU (unguided, and AEGIS's per-action filter). The run of all five methods in one
-program, the `--smoke` preset's shape, compiled for over 30 minutes here (the MJX arm
-predictor inside the guided sampler inside the MJX scene): it is marked `full_smoke`,
+program, the `--smoke` preset's shape, compiles far beyond the suite's budget on such a
+CPU (the MJX arm predictor inside the guided sampler inside the MJX scene; timing in
+tests/README.md): it is marked `full_smoke`,
 left out of the default run (pyproject's addopts), and run with `pytest -m full_smoke`
 or `jaxsafe bench --smoke` on a machine that affords it."""
 
