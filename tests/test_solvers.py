@@ -52,11 +52,15 @@ def _problem(inst, dtype, gamma=0.9, d_safe=0.01):
     )
 
 
-# One jitted solver per (method, options), shared by every test that uses them.
+# One jitted solver per (method, options), shared by every test that uses them. The tests
+# of a method check the method's own answer (polish=False unless asked): the fallbacks
+# would hide a method that fails, and they have their own tests
+# (test_fallbacks_converge_what_the_method_leaves, test_restore_blends_towards_zero_motion).
 _JITTED = {}
 
 
 def _jit(**options):
+    options = {"polish": False, **options}
     key = tuple(sorted(options.items()))
     if key not in _JITTED:
 
@@ -253,9 +257,9 @@ def test_gradients_match_finite_differences(x64, method, diff):
     actions, p0, obstacles, _, predictor = _problem(inst, jnp.float64)
     weights = jnp.asarray(np.random.default_rng(7).normal(size=actions.shape))
 
-    def loss(actions, gamma, d_safe, centers, radii):
+    def solve(actions, gamma, d_safe, centers, radii):
         config = jaxsafe.SafetyConfig(semi_axes=ref.SEMI_AXES, d_safe=d_safe, gamma=gamma)
-        out = jaxsafe.correct(
+        return jaxsafe.correct(
             actions,
             p0,
             jaxsafe.Spheres(centers, radii),
@@ -264,22 +268,21 @@ def test_gradients_match_finite_differences(x64, method, diff):
             method=method,
             diff=diff,
             max_iters=40,
+            polish=False,  # the method's own derivative
         )
-        return jnp.sum(weights * out.actions)
+
+    def loss(*args):
+        return jnp.sum(weights * solve(*args).actions)
 
     args = (actions, jnp.asarray(0.9), jnp.asarray(0.01), obstacles.centers, obstacles.radii)
-    base = jax.jit(jaxsafe.correct, static_argnames=("max_iters", "method"))(
-        actions,
-        p0,
-        obstacles,
-        jaxsafe.SafetyConfig(semi_axes=ref.SEMI_AXES),
-        predictor,
-        method=method,
-        max_iters=40,
-    )
+    solved = jax.jit(solve)
+    base = solved(*args)
     assert int(base.status) == Status.SUCCESS and float(jnp.sum(base.delta**2)) > 0
     grads = jax.jit(jax.grad(loss, argnums=range(5)))(*args)
-    f = jax.jit(loss)
+
+    def f(*a):  # the loss from the forward program alone, in float64 numpy
+        return float(np.sum(np.asarray(weights) * np.asarray(solved(*a).actions)))
+
     eps = 1e-5
     rng = np.random.default_rng(11)
     for i, (arg, grad) in enumerate(zip(args, grads, strict=True)):
@@ -333,7 +336,10 @@ def test_interior_batch_equals_single_calls(x64, monkeypatch):
     predictor = jaxsafe.SingleIntegrator(**PREDICTOR_ARGS)
 
     def one(a, p, c, r):
-        return jaxsafe.correct(a, p, jaxsafe.Spheres(c, r), config, predictor, method="interior")
+        # The interior point's own lanes: the fallbacks are tested on their own.
+        return jaxsafe.correct(
+            a, p, jaxsafe.Spheres(c, r), config, predictor, method="interior", polish=False
+        )
 
     args = (stack["actions"], stack["p0"], stack["centers"], stack["radii"])
     assert _interior._tiling(600) == (1, 624)
@@ -430,7 +436,7 @@ def test_warm_start_from_solution(x64, method):
     args = _problem(inst, jnp.float64)
     first = _jit(method=method)(*args)
     assert int(first.status) == Status.SUCCESS
-    again = jaxsafe.correct(*args, method=method, init=first)
+    again = jaxsafe.correct(*args, method=method, init=first, polish=False)
     assert int(again.iterations) <= 1
     np.testing.assert_allclose(again.delta, first.delta, atol=1e-8)
 
@@ -467,21 +473,30 @@ def test_every_solver_follows_the_one_chain_definition(x64, method, monkeypatch)
     b = _batch(instances, jnp.float64)
     predictor = jaxsafe.SingleIntegrator(**PREDICTOR_ARGS)
 
-    def solve(gamma):
+    def solve_at(gamma, a, p, c, r):
         config = jaxsafe.SafetyConfig(
             semi_axes=jnp.asarray(ref.SEMI_AXES), d_safe=jnp.asarray(0.01), gamma=gamma
         )
+        # The method's own answer (no fallbacks, which would solve the patched chain too).
+        return jaxsafe.correct(
+            a, p, jaxsafe.Spheres(c, r), config, predictor, method=method, polish=False
+        )
 
-        def one(a, p, c, r):
-            return jaxsafe.correct(a, p, jaxsafe.Spheres(c, r), config, predictor, method=method)
+    def program():
+        # gamma is an argument: one program serves both gammas; a fresh vmap (a new
+        # function to jit) traces the patched chain anew.
+        return jax.jit(jax.vmap(solve_at, in_axes=(None, 0, 0, 0, 0)))
 
-        return jax.jit(jax.vmap(one))(b["actions"], b["p0"], b["centers"], b["radii"])
+    original = program()
+
+    def solve(gamma, prog=original):
+        return prog(gamma, b["actions"], b["p0"], b["centers"], b["radii"])
 
     at_half = solve(jnp.asarray(0.45))
     at_full = solve(jnp.asarray(0.9))
-    original = barriers.chain_weights
-    monkeypatch.setattr(barriers, "chain_weights", lambda g: original(g / 2.0))
-    patched = solve(jnp.asarray(0.9))
+    weights = barriers.chain_weights
+    monkeypatch.setattr(barriers, "chain_weights", lambda g: weights(g / 2.0))
+    patched = solve(jnp.asarray(0.9), program())
     np.testing.assert_allclose(patched.delta, at_half.delta, atol=1e-9, rtol=0)
     assert np.asarray(patched.status).tolist() == np.asarray(at_half.status).tolist()
     # The stricter chain asks for more: the two problems' answers differ.
@@ -553,7 +568,9 @@ def test_interior_serves_a_users_affine_predictor(x64):
 
     def solve(method):
         def one(a, p, c, r):
-            return jaxsafe.correct(a, p, jaxsafe.Spheres(c, r), config, predictor, method=method)
+            return jaxsafe.correct(
+                a, p, jaxsafe.Spheres(c, r), config, predictor, method=method, polish=False
+            )
 
         return jax.jit(jax.vmap(one))(b["actions"], b["p0"], b["centers"], b["radii"])
 
@@ -660,9 +677,11 @@ def test_dense_methods_serve_an_arm_predictor(x64, method, mode):
     before = jaxsafe.cbf_residuals(chunk, p0, obstacles, config, pred, mode)
     assert before.shape == (10 if mode == "trajectory" else 1, 2)
     assert float(before[:, 1].min()) < 0 <= float(before[:, 0].min())  # only the link
-    fixed = jaxsafe.correct(
-        chunk, p0, obstacles, config, pred, mode=mode, method=method, action_bound=1.0
-    )
+    fixed = jax.jit(
+        lambda c, p: jaxsafe.correct(
+            c, p, obstacles, config, pred, mode=mode, method=method, action_bound=1.0
+        )
+    )(chunk, p0)
     after = jaxsafe.cbf_residuals(fixed.actions, p0, obstacles, config, pred, mode)
     assert int(fixed.status) == Status.SUCCESS
     assert float(after.min()) >= -1e-7

@@ -437,6 +437,15 @@ def on_lanes(fn):
         current = jax.tree_util.tree_map(full, current, in_batched[1])
         group = _lane_group(axis_size)
 
+        def body_one(carry):
+            # One lane at a time: the unbatched program, not a vmap of width 1.
+            cur, todo = carry
+            i = jnp.argmax(todo)
+            ops = jax.tree_util.tree_map(lambda x, b: x[i] if b else x, operands, in_batched[2])
+            new = fn(jax.tree_util.tree_map(lambda x: x[i], cur), ops)
+            cur = jax.tree_util.tree_map(lambda x, n: x.at[i].set(n), cur, new)
+            return cur, todo.at[i].set(False)
+
         def body(carry):
             cur, todo = carry
             idx = jnp.argsort(~todo, stable=True)[:group]
@@ -451,7 +460,9 @@ def on_lanes(fn):
             cur = jax.tree_util.tree_map(lambda x, n: x.at[idx].set(n), cur, new)
             return cur, todo.at[idx].set(False)
 
-        current, _ = jax.lax.while_loop(lambda c: jnp.any(c[1]), body, (current, mask))
+        current, _ = jax.lax.while_loop(
+            lambda c: jnp.any(c[1]), body_one if group == 1 else body, (current, mask)
+        )
         return current, jax.tree_util.tree_map(lambda _: True, current)
 
     return apply
