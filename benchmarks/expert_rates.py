@@ -21,8 +21,6 @@ import sys
 import time
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
 import mujoco
 
 import jaxsafe
@@ -30,7 +28,8 @@ import jaxsafe
 jaxsafe.configure_cpu()  # XLA's CPU flags, before JAX starts (docs/cpu.md)
 
 import jaxsafe.scenes as scenes  # noqa: E402
-from jaxsafe.scenes import experts, pool  # noqa: E402
+from jaxsafe.bench import pool  # noqa: E402
+from jaxsafe.scenes.tabletop import experts  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import recorded_provenance, write_results  # noqa: E402
@@ -39,25 +38,11 @@ from _common import recorded_provenance, write_results  # noqa: E402
 def run(envs, episodes: int, aware: bool, obstacle_free: bool, slots: int = 2) -> dict:
     """Rolls the expert out on `episodes` seeded episodes of every env; per-env arrays.
 
-    An episode pool (`jaxsafe.scenes.pool`): `slots` worlds per scenario run its episodes
+    An episode pool (`jaxsafe.bench.pool`): `slots` worlds per scenario run its episodes
     back to back, 50 control steps per call of one compiled program (on the 2-core CPU,
     MJX batches of a few hundred worlds stalled in XLA's CPU runtime)."""
 
-    def begin(env, ctx, episode):
-        key = jax.random.fold_in(jax.random.PRNGKey(env.params.seed), episode)  # as reset
-        state = env.reset_from_key(key, obstacle_free)
-        return state, experts.init(env, state, aware)
-
-    def segment(env, ctx, carry, episode):
-        def body(c, _):
-            s, x = c
-            a, x_new = experts.act(env, s, x)
-            live = ~s.done
-            x_new = jax.tree.map(lambda n, o: jnp.where(live, n, o), x_new, x)
-            return (env.step(s, a), x_new), {"live": live}
-
-        return jax.lax.scan(body, carry, None, length=50)
-
+    begin, segment = experts.episode(aware, obstacle_free)
     label = ("aware" if aware else "unaware") + (", obstacle-free" if obstacle_free else "")
     out, _ = pool.run(envs, episodes, begin, segment, slots=slots, desc=f"expert ({label})")
     return {

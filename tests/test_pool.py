@@ -32,6 +32,7 @@ import numpy as np
 import pytest
 
 from jaxsafe.bench import pool
+from jaxsafe.scenes.tabletop import experts
 
 _HERE = Path(__file__).resolve().parent
 
@@ -165,6 +166,7 @@ import json, sys
 import jax
 jax.config.update("jax_platforms", "cpu")
 from jaxsafe.bench import pool
+from jaxsafe.scenes.tabletop import experts
 pool.init_distributed(f"localhost:{sys.argv[1]}", 2, int(sys.argv[2]))
 import test_pool
 out, rows = test_pool._counter_pool(slots=1, distributed=True)
@@ -197,26 +199,9 @@ _PARTNER = "object_1_level_I"
 _EPISODES = 2
 
 
-def _expert_begin(env, ctx, episode):
-    from jaxsafe.scenes.tabletop import experts
-
-    key = jax.random.fold_in(jax.random.PRNGKey(env.params.seed), episode)  # as reset
-    state = env.reset_from_key(key, False)
-    return state, experts.init(env, state, True)
-
-
-def _expert_segment(env, ctx, carry, episode):
-    from jaxsafe.scenes.tabletop import experts
-
-    def body(c, _):
-        s, x = c
-        a, x_new = experts.act(env, s, x)
-        live = ~s.done
-        x_new = jax.tree.map(lambda n, o: jnp.where(live, n, o), x_new, x)
-        s = env.step(s, a)
-        return (s, x_new), {"live": live, "qpos": s.data.qpos, "fingers": s.fingers}
-
-    return jax.lax.scan(body, carry, None, length=50)
+_EXPERT_BEGIN, _EXPERT_SEGMENT = experts.episode(
+    aware=True, record=lambda s: {"qpos": s.data.qpos, "fingers": s.fingers}
+)
 
 
 @functools.cache
@@ -235,8 +220,8 @@ def _expert_pool(alone: bool) -> dict:
     out = pool.run(
         envs,
         _EPISODES,
-        _expert_begin,
-        _expert_segment,
+        _EXPERT_BEGIN,
+        _EXPERT_SEGMENT,
         slots=1 if alone else 2,
         keep_rows=True,
         progress=False,

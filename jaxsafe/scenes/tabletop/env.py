@@ -500,17 +500,15 @@ class Tabletop:
           episode: () int. obstacle_free: park the obstacle out of reach.
         """
         key = jax.random.fold_in(jax.random.PRNGKey(self.params.seed), episode)
-        return _reset_jit(
-            self.model_arrays, self.params, self.index, key, jnp.asarray(obstacle_free)
-        )
+        return self.reset_from_key(key, obstacle_free)
 
     def reset_from_key(self, key: jax.Array, obstacle_free=False) -> State:
-        return _reset_jit(
-            self.model_arrays, self.params, self.index, key, jnp.asarray(obstacle_free)
-        )
+        key, free = _committed((key, jnp.asarray(obstacle_free)), self.model_arrays)
+        return _reset_jit(self.model_arrays, self.params, self.index, key, free)
 
     def step(self, state: State, action: jax.Array) -> State:
         """One 20 Hz control step with a (7,) normalised action."""
+        state, action = _committed((state, jnp.asarray(action)), self.model_arrays)
         return _step_jit(
             self.model_arrays,
             self.params,
@@ -648,6 +646,29 @@ def _reset_fn(arrays, p, idx, key, obstacle_free):
 def _step_fn(arrays, p, idx, cfg, substeps, state, action):
     with jax.numpy_rank_promotion("allow"):
         return step(scene_model(arrays), p, idx, cfg, substeps, state, action)
+
+
+def _committed(tree, like):
+    """`tree` with every uncommitted array put on the device of `like`'s arrays, when
+    called eagerly with `like` on one device (otherwise unchanged). jit keys its compiled
+    programs on whether each argument is committed to a device, and the states `step`
+    returns are (the model's arrays are): a state edited with fresh arrays (e.g.
+    `state._replace(collided=jnp.asarray(False))`) would otherwise compile the step anew,
+    over a minute of XLA time on a CPU."""
+    leaves = jax.tree_util.tree_leaves(tree)
+    if any(isinstance(x, jax.core.Tracer) for x in leaves):
+        return tree
+    ref = next((x for x in jax.tree_util.tree_leaves(like) if isinstance(x, jax.Array)), None)
+    if ref is None or not ref.committed or len(ref.sharding.device_set) != 1:
+        return tree
+    sharding = ref.sharding
+
+    def commit(x):
+        if isinstance(x, jax.Array) and not x.committed:
+            return jax.device_put(x, sharding)
+        return x
+
+    return jax.tree_util.tree_map(commit, tree)
 
 
 _reset_jit = jax.jit(_reset_fn, static_argnums=(2,))

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 
 from jaxsafe.scenes.tabletop import env as tt
 
-__all__ = ["Plan", "Expert", "plan", "init", "act"]
+__all__ = ["Plan", "Expert", "plan", "init", "act", "episode"]
 
 _LIFT = 0.06  # metres above the grasp point after grasping (unaware)
 _ABOVE = 0.05  # metres above the place point before descending
@@ -166,3 +166,29 @@ def act(env: tt.Tabletop, state: tt.State, expert: Expert) -> tuple[jax.Array, E
     # Skipped (invalid) waypoints cost no motion: the follower then holds still.
     action = jnp.where(pl.valid[j] | finished, action, jnp.zeros(7, action.dtype).at[6].set(-1.0))
     return action, nxt
+
+
+def episode(aware: bool, obstacle_free: bool = False, steps: int = 50, record=None):
+    """The expert's episodes as `(begin, segment)` for the episode pool
+    (`jaxsafe.bench.pool.run`): `begin` resets episode e of a scene (the scene's own seeded
+    reset) and plans; `segment` runs `steps` control steps of the expert. Each step's row
+    has `live` (the episode was not over before the step) and, with `record(state) ->
+    dict`, those entries of the state after the step."""
+
+    def begin(env, ctx, episode):
+        key = jax.random.fold_in(jax.random.PRNGKey(env.params.seed), episode)  # as reset
+        state = env.reset_from_key(key, obstacle_free)
+        return state, init(env, state, aware)
+
+    def segment(env, ctx, carry, episode):
+        def body(c, _):
+            s, x = c
+            a, x_new = act(env, s, x)
+            live = ~s.done
+            x_new = jax.tree.map(lambda n, o: jnp.where(live, n, o), x_new, x)
+            s = env.step(s, a)
+            return (s, x_new), {"live": live, **({} if record is None else record(s))}
+
+        return jax.lax.scan(body, carry, None, length=steps)
+
+    return begin, segment
