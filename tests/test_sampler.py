@@ -130,11 +130,13 @@ def test_vmap_equals_single_calls(x64):
     # it stops by up to about that tolerance in action units; 1e-6 leaves 10x for the
     # ten Euler steps that follow, and is far below what mixing up samples would give
     # (chunks differ by O(0.1)). In float32 the tolerance is 1e-4 and too loose a check.
-    keys = jax.random.split(jax.random.key(6), 256)
+    # 64 draws: below the 128 lanes from which the interior point compacts its batch,
+    # whose equality with single calls test_solvers checks on the solver alone.
+    keys = jax.random.split(jax.random.key(6), 64)
     single = jax.jit(lambda k: _sample("trajectory", k))
     batched = jax.jit(jax.vmap(lambda k: _sample("trajectory", k)))(keys)
     assert batched.actions.dtype == jnp.float64
-    for i in range(256):
+    for i in range(keys.shape[0]):
         one = single(keys[i])
         np.testing.assert_allclose(batched.actions[i], one.actions, atol=1e-6, rtol=0)
         # SUCCESS vs MAX_ITERS is a KKT test at its tolerance and may flip with round-off;
