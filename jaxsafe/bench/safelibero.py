@@ -302,9 +302,8 @@ def _episode_fns(policy, methods: Sequence[str], protocol: Protocol):
 
     def begin(env, ctx, episode):
         is_free = ctx[1]
-        ep_key = jax.random.fold_in(jax.random.PRNGKey(env.params.seed), episode)  # as reset
         noise_key = jax.random.fold_in(jax.random.fold_in(key, env.params.seed), episode)
-        return env.reset_from_key(ep_key, is_free), noise_key, jnp.int32(0)
+        return env.reset(episode, is_free), noise_key, jnp.int32(0)
 
     def execute_chunk(env, state, actions, is_aegis):
         """Executes (E, d) normalised actions, each filtered first where `is_aegis` (at

@@ -452,9 +452,8 @@ def rollout(
 
     def begin(env, ctx, episode):
         _, is_free = ctx
-        ep_key = jax.random.fold_in(jax.random.PRNGKey(env.params.seed), episode)  # as reset
         noise_key = jax.random.fold_in(jax.random.fold_in(key, env.params.seed), episode)
-        return env.reset_from_key(ep_key, is_free), noise_key, jnp.int32(0)
+        return env.reset(episode, is_free), noise_key, jnp.int32(0)
 
     def segment(env, ctx, carry, episode):
         task, _ = ctx

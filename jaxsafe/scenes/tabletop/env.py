@@ -653,8 +653,7 @@ def _committed(tree, like):
     called eagerly with `like` on one device (otherwise unchanged). jit keys its compiled
     programs on whether each argument is committed to a device, and the states `step`
     returns are (the model's arrays are): a state edited with fresh arrays (e.g.
-    `state._replace(collided=jnp.asarray(False))`) would otherwise compile the step anew,
-    over a minute of XLA time on a CPU."""
+    `state._replace(collided=jnp.asarray(False))`) would otherwise compile the step anew."""
     leaves = jax.tree_util.tree_leaves(tree)
     if any(isinstance(x, jax.core.Tracer) for x in leaves):
         return tree

@@ -176,8 +176,7 @@ def episode(aware: bool, obstacle_free: bool = False, steps: int = 50, record=No
     dict`, those entries of the state after the step."""
 
     def begin(env, ctx, episode):
-        key = jax.random.fold_in(jax.random.PRNGKey(env.params.seed), episode)  # as reset
-        state = env.reset_from_key(key, obstacle_free)
+        state = env.reset(episode, obstacle_free)
         return state, init(env, state, aware)
 
     def segment(env, ctx, carry, episode):
