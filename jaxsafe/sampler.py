@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxsafe import _checks, barriers, geometry, solvers
+from jaxsafe import _checks, _jit, barriers, geometry, solvers
 from jaxsafe.dynamics import SingleIntegrator
 
 __all__ = ["Sample", "sample", "METHODS"]
@@ -296,6 +296,46 @@ def sample(
         solver_options,
         guide_iters,
     )
+    return _jit.call(
+        _draw,
+        velocity_fn,
+        key,
+        obs,
+        p0,
+        obstacles,
+        config,
+        predictor,
+        method,
+        num_steps,
+        horizon,
+        action_dim,
+        noise,
+        correct_from,
+        return_trace,
+        solver_options,
+        guide_iters,
+    )
+
+
+def _draw(
+    velocity_fn,
+    key,
+    obs,
+    p0,
+    obstacles,
+    config,
+    predictor,
+    method,
+    num_steps,
+    horizon,
+    action_dim,
+    noise,
+    correct_from,
+    return_trace,
+    solver_options,
+    guide_iters,
+) -> Sample:
+    """`sample` after its checks: the Euler loop with its corrections (one program)."""
     options = dict(solver_options or {})
     options["method"] = solvers.resolve_method(options.get("method", "auto"), predictor)
     if guide_iters == "auto":

@@ -49,16 +49,25 @@ def trajectory_fn():
     return jax.jit(lambda k: _sample("trajectory", k, return_trace=True))
 
 
-def _scans(jaxpr):
-    return [e for e in jaxpr.eqns if e.primitive.name == "scan"]
+def _top_level(jaxpr):
+    """The program's equations, with `sample`'s own compiled call (a `jit` equation, see
+    jaxsafe/_jit.py) opened: what runs at the top level of the one program."""
+    eqns = []
+    for e in jaxpr.eqns:
+        if e.primitive.name in ("jit", "pjit"):
+            eqns += _top_level(e.params["jaxpr"].jaxpr)
+        else:
+            eqns.append(e)
+    return eqns
 
 
 @pytest.mark.parametrize("method", sampler.METHODS)
 def test_one_top_level_scan_of_length_num_steps(method):
     jaxpr = jax.make_jaxpr(lambda k: _sample(method, k).actions)(jax.random.key(0)).jaxpr
-    scans = _scans(jaxpr)
+    eqns = _top_level(jaxpr)
+    scans = [e for e in eqns if e.primitive.name == "scan"]
     assert [e.params["length"] for e in scans] == [N]
-    names = {e.primitive.name for e in jaxpr.eqns}
+    names = {e.primitive.name for e in eqns}
     assert "while" not in names
     assert not any("callback" in n for n in names)
 
@@ -91,6 +100,31 @@ def test_no_retrace_on_new_values():
     other = jaxsafe.Spheres(OBSTACLES.centers + 0.01, OBSTACLES.radii * 1.1)
     run(jax.random.key(1), OBS * 0.9, other, jaxsafe.SafetyConfig(gamma=0.5, d_safe=0.02))
     assert len(traces) == n
+
+
+def test_eager_calls_compile_once():
+    """Outside jit, `sample` runs as one compiled program per signature (jaxsafe/_jit.py):
+    a new key, obs, obstacles and config reuse it; the same key gives the same bits."""
+    traces = []
+
+    def field(x, tau, obs):
+        traces.append(1)
+        return _field(x, tau, obs)
+
+    def draw(key, obs, obstacles, config):
+        return jaxsafe.sample(
+            field, key, obs, P0, obstacles, config, PREDICTOR, horizon=H, action_dim=D
+        )
+
+    a = draw(jax.random.key(0), OBS, OBSTACLES, CONFIG)
+    n = len(traces)
+    other = jaxsafe.Spheres(OBSTACLES.centers + 0.01, OBSTACLES.radii * 1.1)
+    b = draw(jax.random.key(1), OBS * 0.9, other, jaxsafe.SafetyConfig(gamma=0.5, d_safe=0.02))
+    np.testing.assert_array_equal(
+        draw(jax.random.key(0), OBS, OBSTACLES, CONFIG).actions, a.actions
+    )
+    assert len(traces) == n
+    assert not np.array_equal(a.actions, b.actions)
 
 
 def test_same_key_same_result(trajectory_fn):

@@ -312,6 +312,26 @@ def test_compiles_once():
     chex.clear_trace_counter()
 
 
+def test_eager_calls_compile_once():
+    """Outside jit, `correct` runs as one compiled program per signature (jaxsafe/_jit.py):
+    new values of the chunk, the start, the obstacles, gamma and d_safe reuse it, where op
+    by op dispatch would compile its loops again on every call."""
+    base = jaxsafe.SingleIntegrator(**PREDICTOR_ARGS)
+    traces = []
+
+    def predictor(a, p):  # a user's own function: static, the cache keys on it
+        traces.append(1)
+        return base(a, p)
+
+    for i, inst in enumerate(_same_k(3, 2)):
+        a, p, obstacles, config = _problem(inst, jnp.float32, gamma=0.9 - 0.2 * i)[:4]
+        out = jaxsafe.correct(a, p, obstacles, config, predictor)
+        assert float(out.max_violation) <= 1e-5  # the float32 feasibility tolerance, metres
+        if i == 0:
+            first = len(traces)
+    assert len(traces) == first
+
+
 def test_interior_batch_equals_single_calls(x64, monkeypatch):
     # Under vmap the interior point solves the whole batch in one kernel call, lanes
     # trailing, on the CPU padded to an odd multiple of 16 lanes with copies of the first
@@ -483,8 +503,7 @@ def test_every_solver_follows_the_one_chain_definition(x64, method, monkeypatch)
         )
 
     def program():
-        # gamma is an argument: one program serves both gammas; a fresh vmap (a new
-        # function to jit) traces the patched chain anew.
+        # gamma is an argument: one program serves both gammas.
         return jax.jit(jax.vmap(solve_at, in_axes=(None, 0, 0, 0, 0)))
 
     original = program()
@@ -496,6 +515,9 @@ def test_every_solver_follows_the_one_chain_definition(x64, method, monkeypatch)
     at_full = solve(jnp.asarray(0.9))
     weights = barriers.chain_weights
     monkeypatch.setattr(barriers, "chain_weights", lambda g: weights(g / 2.0))
+    # `correct` keeps its traced programs (jaxsafe/_jit.py): drop them, so that the patched
+    # chain is traced anew.
+    jax.clear_caches()
     patched = solve(jnp.asarray(0.9), program())
     np.testing.assert_allclose(patched.delta, at_half.delta, atol=1e-9, rtol=0)
     assert np.asarray(patched.status).tolist() == np.asarray(at_half.status).tolist()

@@ -161,7 +161,10 @@ def test_adapter_gives_the_direct_chunk_openpi_convention(shipped, batched):
         )
 
     via = jax.jit(lambda: run(g.velocity, g.predictor, None))()
-    direct = jax.jit(lambda: run(shipped, direct_pred, obs))()
+    # The field as a closure over the policy and obs, as the adapter's is: the weights are
+    # then the program's constants in both runs (a pytree field's arrays would be inputs
+    # of `sample`'s program, jaxsafe/_jit.py, which XLA folds differently).
+    direct = jax.jit(lambda: run(lambda x, t, _: shipped(x, t, obs), direct_pred, None))()
     if batched:
         # A batch of one is a matrix product where the direct call is a vector product:
         # XLA's kernels round differently, so equal to float32 precision, not bitwise.

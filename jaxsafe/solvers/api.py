@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxsafe import _checks, barriers, geometry
+from jaxsafe import _checks, _jit, barriers, geometry
 from jaxsafe.dynamics.protocol import AffinePredictor
 from jaxsafe.solvers import _implicit, auglag, interior, problem, sqp
 from jaxsafe.solvers.problem import Correction, Status
@@ -438,4 +438,4 @@ def correct(
     bound = None
     if action_bound is not None:
         bound = jnp.asarray(action_bound, actions.dtype)
-    return _solve(opts, actions, p0, obstacles, config, predictor, init, bound)
+    return _jit.call(_solve, opts, actions, p0, obstacles, config, predictor, init, bound)
