@@ -45,3 +45,16 @@ def x64():
     """Runs the test in float64 (gradient checks, references against scipy)."""
     with jax.enable_x64(True):
         yield
+
+
+# With -n, `--dist loadgroup` runs each xdist group in one worker, in collection order.
+# Every file is its own group (so a file's tests share its compiled fixtures), except where
+# a notebook compiles what a test file then needs: the quickstart runs `run_episodes` as
+# test_point_robot.py's paper claim does, so that test's programs come from the run's
+# compilation cache (above) instead of being compiled a second time in the other worker.
+_UNITS = {"quickstart.ipynb": "point_robot", "test_point_robot.py": "point_robot"}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        item.add_marker(pytest.mark.xdist_group(_UNITS.get(item.path.name, str(item.path))))
