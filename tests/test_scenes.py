@@ -253,6 +253,31 @@ def _run_expert(env, state, aware):
     return state
 
 
+def test_plan_rows_name_the_task_points():
+    """`experts.PLAN_ROWS` (what benchmarks/safelibero_margins.py scores): the gripper closes
+    at each used slot's grasp row, on the object's grasp point, and opens at its place row;
+    the drawer's handle row is where it closes on the handle."""
+    env = scenes.make("goal_1_level_II")  # a drawer task with two goal slots
+    state = env.reset(3)
+    plan = experts.plan(env, state, aware=True)
+    p, rows = env.params, experts.PLAN_ROWS
+    grip, pos, valid = np.asarray(plan.grip), np.asarray(plan.pos), np.asarray(plan.valid)
+    (h,) = rows["handle"]
+    assert valid[h] and grip[h] < 0 < grip[h + 1]
+    np.testing.assert_allclose(pos[h], tt.drawer_handle(p, env.index, state), atol=1e-6)
+    objects = np.asarray(env.object_pos(state))
+    for g, (gr, pl) in enumerate(zip(rows["grasp"], rows["place"], strict=True)):
+        assert valid[gr] == valid[pl] == bool(p.goal_used[g])
+        assert grip[gr] < 0 < grip[gr + 1] and grip[pl] > 0 > grip[pl + 1]
+        o = int(p.goal_obj[g])
+        np.testing.assert_allclose(pos[gr, :2], objects[o, :2], atol=1e-6)
+        # Travel: above the grasp, the lift, above the place point twice (its xy each).
+        travel = rows["travel"][4 * g : 4 * g + 4]
+        for r, over in zip(travel, (gr, gr, pl, pl), strict=True):
+            np.testing.assert_allclose(pos[r, :2], pos[over, :2], atol=1e-6)
+            assert pos[r, 2] > pos[over, 2] and valid[r] == valid[over]
+
+
 def test_unaware_expert_solves_obstacle_free_episode(env):
     state = _run_expert(env, env.reset(1, obstacle_free=True), aware=False)
     assert bool(state.success) and not bool(state.collided)

@@ -31,13 +31,24 @@ import jax.numpy as jnp
 
 from jaxsafe.scenes.tabletop import env as tt
 
-__all__ = ["Plan", "Expert", "plan", "init", "act", "episode"]
+__all__ = ["PLAN_ROWS", "Plan", "Expert", "plan", "init", "act", "episode"]
 
 _LIFT = 0.06  # metres above the grasp point after grasping (unaware)
 _ABOVE = 0.05  # metres above the place point before descending
 _DROP = 0.012  # metres between the object's bottom and its support at release
 _CLEAR = 0.05  # metres the aware expert keeps the held object above the obstacle
 _REACH = 0.003  # metres, waypoint tolerance
+
+
+# Rows of a `Plan` by what the TCP does there: the drawer handle it grasps, each goal
+# slot's grasp and place points (where the gripper closes and opens), and the aware
+# expert's travel waypoints (above the grasp, the lift, above the place, the back-off).
+PLAN_ROWS = {
+    "handle": (1,),
+    "grasp": tuple(6 + 8 * g + 1 for g in range(tt.N_GOAL)),
+    "place": tuple(6 + 8 * g + 5 for g in range(tt.N_GOAL)),
+    "travel": tuple(6 + 8 * g + i for g in range(tt.N_GOAL) for i in (0, 3, 4, 7)),
+}
 
 
 class Plan(NamedTuple):
