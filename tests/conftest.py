@@ -49,10 +49,16 @@ def x64():
 
 # With -n, `--dist loadgroup` runs each xdist group in one worker, in collection order.
 # Every file is its own group (so a file's tests share its compiled fixtures), except where
-# a notebook compiles what a test file then needs: the quickstart runs `run_episodes` as
-# test_point_robot.py's paper claim does, so that test's programs come from the run's
-# compilation cache (above) instead of being compiled a second time in the other worker.
-_UNITS = {"quickstart.ipynb": "point_robot", "test_point_robot.py": "point_robot"}
+# two compile the same programs: the quickstart runs `run_episodes` as test_point_robot.py's
+# paper claim does, so that test's programs come from the run's compilation cache (above);
+# test_mjx_predictor.py and test_scenes.py step and reset the tabletop (one compiled
+# program for every scenario), so the second file reuses the first's in-process.
+_UNITS = {
+    "quickstart.ipynb": "point_robot",
+    "test_point_robot.py": "point_robot",
+    "test_mjx_predictor.py": "tabletop",
+    "test_scenes.py": "tabletop",
+}
 
 
 def pytest_collection_modifyitems(config, items):
