@@ -709,3 +709,32 @@ def test_dense_methods_serve_an_arm_predictor(x64, method, mode):
     assert float(after.min()) >= -1e-7
     assert float(jnp.abs(fixed.actions[:, :3]).max()) <= 1.0 + 1e-9
     assert float(jnp.linalg.norm(fixed.delta)) > 0
+
+
+def test_chunks_aimed_at_an_obstacle_centre_converge():
+    # A straight chunk aimed at a sphere's centre is the chain's symmetric case: passing
+    # left and right are equally good, and a method can stop at a poor stationary point
+    # between them. The default solve (method and fallbacks) must still converge on every
+    # such chunk, in float32. Random directions, distances, radii and gamma.
+    rng = np.random.default_rng(11)
+    n = 32
+    ang = rng.uniform(-np.pi, np.pi, n)
+    u = np.stack([np.cos(ang), np.sin(ang), np.zeros(n)], 1)
+    speed = rng.uniform(2.0, 4.0, n)  # units per step: the chunk travels 0.2-0.4 m
+    actions = np.zeros((n, ref.H, ref.D))
+    actions[:, :, :3] = (speed[:, None] * u)[:, None, :]
+    p0 = rng.uniform(-0.2, 0.2, (n, 3))
+    reach = rng.uniform(0.2, 0.3, n)  # metres to the centre, beyond the start's margin
+    centres = (p0 + reach[:, None] * u)[:, None, :]
+    radii = rng.uniform(0.02, 0.05, (n, 1))
+    gamma = rng.uniform(0.2, 0.95, n)
+    predictor = jaxsafe.SingleIntegrator(**PREDICTOR_ARGS)
+
+    def one(a, p, c, r, g):
+        config = jaxsafe.SafetyConfig(semi_axes=jnp.asarray(ref.SEMI_AXES), gamma=g)
+        return jaxsafe.correct(a, p, jaxsafe.Spheres(c, r), config, predictor)
+
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    out = jax.jit(jax.vmap(one))(*map(f32, (actions, p0, centres, radii, gamma)))
+    status = np.asarray(out.status)
+    assert np.all(status == Status.SUCCESS), (np.bincount(status), gamma[status != 0])

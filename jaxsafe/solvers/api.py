@@ -31,11 +31,11 @@ _DIFFS = ("implicit", "unrolled")
 # Predictors without banded structure (MJX rollouts, learned models): docs/solvers.md
 # records the measurements behind the choice.
 _DENSE_DEFAULT = "auglag"
-# The fallbacks' SQP, warm-started from an unconverged answer: on the random scenes of
-# benchmarks/sampler_convergence.py the chunks the interior point leaves unconverged are the
-# hard ones (a farther local optimum, long chains of active rows), which took SQP up to 40
-# iterations from there; it runs on those chunks alone.
-_POLISH = sqp.SQP(max_iters=60)
+# The fallbacks' SQP, warm-started from an unconverged answer and then from zero: the
+# chunks a method leaves unconverged are the hard ones (a farther local optimum, long
+# chains of active rows, a chunk aimed at an obstacle's centre), on which SQP converges
+# only linearly in float32; it runs on those chunks alone (tests/test_solvers.py).
+_POLISH = sqp.SQP(max_iters=100)
 
 
 def resolve_method(method, predictor):
@@ -236,19 +236,39 @@ def _solve_at_full_precision(opts, actions, p0, obstacles, config, predictor, in
         return out + _measures(p, pred, opts.mode, out[0], out[1])
 
     def polish(current, prob_args):
-        """SQP from the unconverged answer; then, if still infeasible, `restore`."""
+        """SQP from the unconverged answer, then SQP from a cold start; then, if still
+        infeasible, `restore`."""
         delta, lam, iters, viol, kkt = current
         p = problem.Problem(*prob_args)
         pred = rebuild(p.predictor_leaves)
-        _, jac = problem.linearize(p, pred, opts.mode, delta)
-        d2, l2, it2 = sqp.solve(
-            p, pred, polish_opts, delta, lam, tol, feas_tol, _regulariser(jac, reg_rel)
+        lo_p, hi_p = problem.box(p)
+        cold = jnp.clip(jnp.zeros_like(delta), lo_p, hi_p)
+        g_cold, jac_cold = problem.linearize(p, pred, opts.mode, cold)
+        starts = ((delta, lam), (cold, problem.cold_multipliers(g_cold, jac_cold, cold)))
+
+        def attempt(i, state):
+            # The answer's own neighbourhood first; an answer stuck at a poor stationary
+            # point of the nonconvex chain (e.g. a chunk aimed at an obstacle's centre,
+            # where left and right are equally good) is left from zero instead.
+            delta, lam, iters, viol, kkt = state
+            d0 = jnp.where(i == 0, starts[0][0], starts[1][0])
+            l0 = jnp.where(i == 0, starts[0][1], starts[1][1])
+            _, jac = problem.linearize(p, pred, opts.mode, d0)
+            d2, l2, it2 = sqp.solve(
+                p, pred, polish_opts, d0, l0, tol, feas_tol, _regulariser(jac, reg_rel)
+            )
+            v2, k2 = _measures(p, pred, opts.mode, d2, l2)
+            better = ((v2 <= feas_tol) & (k2 <= tol)) | ((v2 <= feas_tol) & (viol > feas_tol))
+            pick = lambda new, old: jnp.where(better, new, old)  # noqa: E731
+            return pick(d2, delta), pick(l2, lam), iters + it2, pick(v2, viol), pick(k2, kkt)
+
+        def unconverged(carry):
+            i, state = carry
+            return (i < len(starts)) & ~((state[3] <= feas_tol) & (state[4] <= tol))
+
+        _, (delta, lam, iters, viol, kkt) = jax.lax.while_loop(
+            unconverged, lambda c: (c[0] + 1, attempt(c[0], c[1])), (0, current)
         )
-        v2, k2 = _measures(p, pred, opts.mode, d2, l2)
-        better = ((v2 <= feas_tol) & (k2 <= tol)) | ((v2 <= feas_tol) & (viol > feas_tol))
-        pick = lambda new, old: jnp.where(better, new, old)  # noqa: E731
-        delta, lam, viol, kkt = pick(d2, delta), pick(l2, lam), pick(v2, viol), pick(k2, kkt)
-        iters = iters + it2
         d3, found = problem.restore(p, pred, opts.mode, delta, feas_tol)
         use = found & (viol > feas_tol)
         zero_lam = jnp.zeros_like(lam)

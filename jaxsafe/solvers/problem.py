@@ -24,7 +24,10 @@ Status codes (`Status`, one per chunk; diffrax-RESULTS style, the worst that app
 code's `message` says what happened and what to do).
 
 Fallbacks, in order, for a chunk whose solve did not pass the KKT test:
-  polish   SQP (`jaxsafe.solvers.sqp`), warm-started from the answer and its multipliers;
+  polish   SQP (`jaxsafe.solvers.sqp`), warm-started from the answer and its multipliers,
+           and where that does not converge SQP again from zero (an answer stuck at a poor
+           stationary point of the nonconvex chain, e.g. between passing an obstacle on
+           its left and on its right, is not left from its own neighbourhood); each result
            kept if it converged, or if it is feasible where the answer was not. Under vmap
            only the unconverged chunks run it: they are gathered into a batch of their own
            (`on_lanes`), so the batch's cost stays that of its primary method.
