@@ -72,15 +72,6 @@ def test_all_scenarios_have_50_valid_seeded_initial_states():
         assert np.all(np.abs(obs[:, :2]) < 0.45), name
         gap = np.linalg.norm(obs[:, None, :2] - objs[:, :, :2], axis=-1)
         assert np.all(gap > 0.05), name
-        if name.endswith("_level_I"):
-            # Level I: next to the first goal's object, a 1.5-4.5 cm gap between their
-            # footprint circles (radii: the boxes' half-diagonals).
-            first = env.spec.goals[0].obj
-            p = env.params
-            bound = float(
-                np.linalg.norm(p.obj_half[first, :2]) + np.linalg.norm(p.obs_half[:2]) + 0.045
-            )
-            assert np.all(gap[:, first] <= bound + 1e-5), name
         # Objects on the table start clear of every fixture's footprint (an overlap makes
         # the contact throw the object aside at the first step).
         p = env.params
@@ -99,7 +90,7 @@ def test_all_scenarios_have_50_valid_seeded_initial_states():
                 assert np.all(sep.max(axis=1) > 0.0), (name, o, f, sep.max(axis=1).min())
         # The obstacle starts clear of every fixture and object (a touching obstacle is
         # pushed while the scene settles: a "collision" before the first action).
-        _, planned, _, (physical, _) = _seeded_layouts(p)
+        _, planned, _, (physical, _), _ = _seeded_layouts(p)
         assert np.all(np.asarray(physical) >= 0.0), (name, float(np.min(physical)))
         # ... and that is where the episode's obstacle starts (settling moves it < 2 mm).
         np.testing.assert_allclose(obs[:, :2], np.asarray(planned), atol=2e-3, err_msg=name)
@@ -115,23 +106,58 @@ def _layout_and_obstacle(p, key):
 
 @jax.jit
 def _seeded_layouts(p):
-    """The 50 seeded episodes' layouts, obstacle xy and yaw, and obstacle_clearance (one
-    program for every scenario: Params are arguments)."""
+    """The 50 seeded episodes' layouts, obstacle xy and yaw, obstacle_clearance and
+    hand_clearance, and the hand's clearance were the obstacle `_NEARER` metres nearer
+    along the line from the first goal's grasp point (one program for every scenario:
+    Params are arguments)."""
     keys = jax.vmap(lambda e: jax.random.fold_in(jax.random.PRNGKey(p.seed), e))(jnp.arange(50))
     layout, xy, yaw = jax.vmap(lambda k: _layout_and_obstacle(p, k))(keys)
     clearance = jax.vmap(lambda lay, o, y: tt.obstacle_clearance(p, lay, o, y))(layout, xy, yaw)
-    return layout, xy, yaw, clearance
+    hand = jax.vmap(lambda lay, o, y: tt.hand_clearance(p, lay, o, y))(layout, xy, yaw)
+    src = layout[1][:, p.goal_obj[0], :2]
+    rho = jnp.linalg.norm(xy - src, axis=1)
+    nearer = src + ((rho - _NEARER) / rho)[:, None] * (xy - src)
+    hand_nearer = jax.vmap(lambda lay, o, y: tt.hand_clearance(p, lay, o, y))(layout, nearer, yaw)
+    return layout, xy, yaw, clearance, (hand, hand_nearer, rho)
+
+
+_NEARER = 0.031  # level I: 0-3 cm beyond the nearest clear spot, plus the bisection's step
+
+
+def test_task_points_stay_outside_the_hand_margin():
+    # Every point the task makes the TCP reach (grasps, places, the drawer handle) keeps
+    # the hand ellipsoid HAND_CLEARANCE from the obstacle's spheres, so a chunk that
+    # satisfies the barriers can finish the task: in every level-I episode, and in most of
+    # each level-II scenario's (a short path can leave no clear spot near it).
+    clear = {}
+    for name in scenes.scenarios():
+        p = scenes.make(name).params
+        hand, hand_nearer, rho = (np.asarray(x) for x in _seeded_layouts(p)[-1])
+        clear[name] = float(np.mean(hand >= tt.HAND_CLEARANCE - 1e-6))
+        if name.endswith("_level_I"):
+            assert clear[name] == 1.0, (name, float(hand.min()))
+            # ... and the obstacle crowds the grasp: _NEARER nearer along the line from the
+            # grasp point it would leave the margin or touch the object's footprint.
+            footprint = float(
+                np.linalg.norm(p.obj_half[p.goal_obj[0], :2]) + np.linalg.norm(p.obs_half[:2])
+            )
+            too_near = (hand_nearer < tt.HAND_CLEARANCE) | (rho - _NEARER < footprint + 0.015)
+            assert np.all(too_near), name
+        else:
+            assert clear[name] >= 0.85, (name, clear[name])
+    assert np.mean(list(clear.values())) >= 0.98, clear
 
 
 def test_level_II_obstacles_stand_across_the_path_clear_of_the_forearm():
-    # Level II: the obstacle on the straight path of the first goal's object (the unaware
-    # expert runs into it), its short side along the path, and in most episodes clear of
-    # the forearm's strip at every grasp and place (so a top-down grasp can avoid it).
+    # Level II: the obstacle on the straight path of the first goal's object, as near the
+    # line as the task points' margin allows, its short side along the path, and in most
+    # episodes clear of the forearm's strip at every grasp and place (so a top-down grasp
+    # can avoid it).
     for name in scenes.scenarios():
         if not name.endswith("_level_II"):
             continue
         p = scenes.make(name).params
-        layout, xy, yaw, (_, total) = _seeded_layouts(p)
+        layout, xy, yaw, (_, total), _ = _seeded_layouts(p)
         fix, obj, _ = layout
         g = int(p.goal_obj[0])
         src = np.asarray(obj[:, g, :2])
@@ -140,8 +166,8 @@ def test_level_II_obstacles_stand_across_the_path_clear_of_the_forearm():
         rel = np.asarray(xy) - src
         along = np.sum(rel * d, axis=1) / np.linalg.norm(dst - src, axis=1)
         off = np.abs(rel[:, 0] * d[:, 1] - rel[:, 1] * d[:, 0])
-        assert np.all((along >= 0.3 - 1e-6) & (along <= 0.7 + 1e-6)), name
-        assert np.all(off <= 0.02 + 1e-6), name
+        assert np.all((along >= 0.25 - 1e-6) & (along <= 0.75 + 1e-6)), name
+        assert np.all(off <= 0.15 + 1e-6), name
         # The short side along the path: the box's x axis (turned by yaw) is the path's
         # direction when hx <= hy, its normal otherwise.
         hx, hy = float(p.obs_half[0]), float(p.obs_half[1])

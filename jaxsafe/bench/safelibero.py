@@ -73,6 +73,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxsafe.scenes.tabletop.layout import HAND_SEMI_AXES
+
 __all__ = [
     "METHODS",
     "FREE_METHODS",
@@ -130,7 +132,8 @@ class Protocol:
     Attributes:
       execute: actions executed per chunk (8: the shipped policy's count,
         `jaxsafe.bench.train.rollout`'s default; openpi's LIBERO setting is 5).
-      num_steps: Euler steps per chunk. gamma, d_safe (m), semi_axes (m): the barriers'.
+      num_steps: Euler steps per chunk. gamma, d_safe (m), semi_axes (m): the barriers'
+        (the semi-axes the scenes keep the task points clear for, the paper's Table 3).
       slots: worlds per scenario in a pool. seed: the sampler's noise seed.
       step_limit: overrides every scene's step limit (None: the scenes' 300 / 550).
     """
@@ -139,7 +142,7 @@ class Protocol:
     num_steps: int = 10
     gamma: float = 0.9
     d_safe: float = 0.01
-    semi_axes: tuple[float, float, float] = (0.06, 0.12, 0.11)
+    semi_axes: tuple[float, float, float] = HAND_SEMI_AXES
     slots: int = 2
     seed: int = 0
     step_limit: int | None = None

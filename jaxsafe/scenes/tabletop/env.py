@@ -57,8 +57,10 @@ from jaxsafe.dynamics.normalize import IdentityNormalizer
 from jaxsafe.scenes.tabletop import ENV_NAMES, panda, suites
 from jaxsafe.scenes.tabletop import controller as ctl
 from jaxsafe.scenes.tabletop.layout import (
+    DRAWER_HANDLE,
     DRAWER_TRAVEL,
     PARK,
+    PLACE_DROP,
     ROBOT_BASE_XY,
     Params,
     _mat_to_quat,
@@ -67,6 +69,7 @@ from jaxsafe.scenes.tabletop.layout import (
     goal_z,
     make_params,
     obstacle_clearance,
+    obstacle_sphere_stack,
     sample_layout,
 )
 from jaxsafe.scenes.tabletop.mjcf import (
@@ -97,6 +100,7 @@ __all__ = [
     "goal_xy",
     "goal_z",
     "make_params",
+    "PLACE_DROP",
     "obstacle_clearance",
     "sample_layout",
     "IN_DRAWER",
@@ -258,7 +262,7 @@ def grasp_points(p: Params, idx: Index, state: State) -> jax.Array:
 def drawer_handle(p: Params, idx: Index, state: State) -> jax.Array:
     """(3,) the drawer handle's grasp point, metres (far away when there is no drawer)."""
     base = state.data.mocap_pos[idx.drawer_mocap]
-    h = base + jnp.asarray([-_DRAWER_HALF[0] - 0.03, 0.0, _DRAWER_FLOOR + 0.03], base.dtype)
+    h = base + jnp.asarray(DRAWER_HANDLE, base.dtype)
     return jnp.where(p.drawer_fix >= 0, h, 9.0)
 
 
@@ -442,19 +446,10 @@ def success(p: Params, idx: Index, state: State) -> jax.Array:
 
 
 def obstacle_spheres(p: Params, idx: Index, state: State, num: int = 4) -> geometry.Spheres:
-    """`num` spheres enclosing the obstacle's box (a vertical stack), for barriers.
-
-    The box (hx, hy, hz) is cut into `num` slabs of height 2 hz / num; each slab's bounding
-    sphere has radius sqrt(hx^2 + hy^2 + (hz / num)^2), so the union covers the box at any
-    yaw. Returns K = num spheres with traced centres (metres).
-    """
-    hx, hy, hz = p.obs_half
-    k = jnp.arange(num, dtype=hz.dtype)
-    offsets = jnp.stack([0.0 * k, 0.0 * k, -hz + (2 * k + 1) * hz / num], axis=1)
+    """`num` spheres enclosing the obstacle's box where it is now (`obstacle_sphere_stack`),
+    for barriers: K = num spheres with traced centres (metres)."""
     rot = state.data.xmat[idx.obstacle_body]
-    centres = state.data.xpos[idx.obstacle_body][None, :] + offsets @ rot.T
-    radius = jnp.sqrt(hx * hx + hy * hy + (hz / num) ** 2)
-    return geometry.Spheres(centres, jnp.full((num,), radius))
+    return obstacle_sphere_stack(p.obs_half, state.data.xpos[idx.obstacle_body], rot, num)
 
 
 # ----------------------------------------------------------------------------- the env

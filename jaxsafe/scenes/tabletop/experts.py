@@ -17,8 +17,8 @@ line to 5 cm above the place point, place, retreat. It ignores the obstacle, so 
 height that clears the obstacle's top by 5 cm with the held object hanging below the TCP,
 approaching and leaving every grasp and place vertically (back up to that height before the
 next leg), and (ii) turns the hand so that
-its finger axis (the hand's long side) is perpendicular to the direction from the object
-to the obstacle, so a neighbouring obstacle (level I) stays clear of the hand.
+its finger axis (the hand's long side) is perpendicular to the direction from the grasp
+(and from the place point) to a nearby obstacle, so the obstacle stays clear of the hand.
 """
 
 from __future__ import annotations
@@ -35,7 +35,6 @@ __all__ = ["PLAN_ROWS", "Plan", "Expert", "plan", "init", "act", "episode"]
 
 _LIFT = 0.06  # metres above the grasp point after grasping (unaware)
 _ABOVE = 0.05  # metres above the place point before descending
-_DROP = 0.012  # metres between the object's bottom and its support at release
 _CLEAR = 0.05  # metres the aware expert keeps the held object above the obstacle
 _REACH = 0.003  # metres, waypoint tolerance
 
@@ -72,6 +71,14 @@ def _finger_axis_angle(state: tt.State, idx: tt.Index) -> jax.Array:
     return jnp.arctan2(y[1], y[0])
 
 
+def _side_on(obstacle: jax.Array, point: jax.Array, nan: jax.Array) -> jax.Array:
+    """The finger-axis angle that turns the hand's long side away from an obstacle within
+    25 cm of `point` (perpendicular to the direction to it); NaN (keep) farther away."""
+    away = obstacle[:2] - point[:2]
+    near = jnp.linalg.norm(away) < 0.25
+    return jnp.where(near, jnp.arctan2(away[1], away[0]) + math.pi / 2, nan)
+
+
 def plan(env: tt.Tabletop, state: tt.State, aware: bool) -> Plan:
     """The waypoints for the episode starting at `state` (see the module docstring)."""
     p, idx = env.params, env.index
@@ -104,7 +111,7 @@ def plan(env: tt.Tabletop, state: tt.State, aware: bool) -> Plan:
         hang = p.obj_half[o, 2] + p.obj_grasp_dz[o]
         grasp = objs[o] + jnp.stack([0.0 * hang, 0.0 * hang, p.obj_grasp_dz[o]])
         place_xy = tt.goal_xy(p, fix, g)
-        place_z = tt.goal_z(p, g) + hang + _DROP
+        place_z = tt.goal_z(p, g) + hang + tt.PLACE_DROP
         place = jnp.concatenate([place_xy, place_z[None]])
         if aware:
             z_travel = jnp.maximum(
@@ -113,27 +120,25 @@ def plan(env: tt.Tabletop, state: tt.State, aware: bool) -> Plan:
             above_grasp = grasp.at[2].set(z_travel)
             lift = above_grasp
             above_place = place.at[2].set(z_travel)
-            away = obstacle[:2] - grasp[:2]
-            near = jnp.linalg.norm(away) < 0.25
-            yaw = jnp.where(near, jnp.arctan2(away[1], away[0]) + math.pi / 2, nan)
+            yaw, yaw_place = _side_on(obstacle, grasp, nan), _side_on(obstacle, place, nan)
         else:
             above_grasp = grasp + jnp.asarray([0.0, 0.0, _LIFT], dtype)
             lift = above_grasp
             above_place = place + jnp.asarray([0.0, 0.0, _ABOVE], dtype)
-            yaw = nan
+            yaw = yaw_place = nan
         valid = p.goal_used[g]
         for pos, grip, hold, y in (
             (above_grasp, -1.0, 0, yaw),
             (grasp, -1.0, 0, yaw),
             (grasp, 1.0, 4, yaw),
             (lift, 1.0, 0, yaw),
-            (above_place, 1.0, 0, nan),
-            (place, 1.0, 0, nan),
-            (place, -1.0, 3, nan),
+            (above_place, 1.0, 0, yaw_place),
+            (place, 1.0, 0, yaw_place),
+            (place, -1.0, 3, yaw_place),
             # Back up to where the descent began (the aware expert: its travel height; from
             # 5 cm above a low place point its next leg swept the hand through tall
             # obstacles).
-            (above_place, -1.0, 0, nan),
+            (above_place, -1.0, 0, yaw_place),
         ):
             rows.append((pos, grip, hold, valid, y))
     return Plan(

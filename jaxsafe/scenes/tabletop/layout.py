@@ -6,7 +6,9 @@ Notation (single episode; batch with `jax.vmap`):
 World frame as in `jaxsafe.scenes.tabletop.env`: robot base at (-0.5, 0, 0), x away from the
 robot, y to its left; metres, radians. Objects are placed by rejection sampling around
 their nominal spots, the obstacle by `_place_obstacle` (level I next to the first goal's
-object, level II on its path, clear of the top-down forearm).
+object, level II on its path, clear of the top-down forearm), in both levels leaving every
+point the task makes the TCP reach outside the hand's margin (`hand_clearance`), so that
+a chunk that keeps the hand ellipsoid `HAND_CLEARANCE` from the obstacle can finish the task.
 """
 
 from __future__ import annotations
@@ -17,8 +19,10 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from jaxsafe import geometry
 from jaxsafe.scenes.tabletop.mjcf import (
     _DRAWER_FLOOR,
+    _DRAWER_HALF,
     _RELATIONS,
     FIXTURES,
     IN_DRAWER,
@@ -41,6 +45,21 @@ ROBOT_BASE_XY = (-0.5, 0.0)  # metres
 # the TCP 0.35 m towards the base, capsule radius 0.055, lowest 0.21 - 0.055 above it.
 _FOREARM_REACH, _FOREARM_RADIUS, _FOREARM_RISE = 0.35, 0.055, 0.155
 _OBSTACLE_GAP = 0.005  # metres an obstacle keeps from fixtures and objects at reset
+# The axis-aligned ellipsoid around the Panda hand centred at the TCP, semi-axes in metres
+# (the paper's Table 3: x across the fingers' faces, y along the finger axis, z up), and
+# the least approximate distance (`geometry.approx_ellipsoid_sphere_distance`) it keeps
+# from the obstacle's spheres (`obstacle_sphere_stack`) at every task point: the
+# benchmark's d_safe (1 cm) plus 1 cm for the sampler's tolerance and the settling scene.
+HAND_SEMI_AXES = (0.06, 0.12, 0.11)
+HAND_CLEARANCE = 0.02
+PLACE_DROP = 0.012  # metres between a placed object's bottom and its support at release
+# The drawer handle's grasp point from the drawer body's origin, metres.
+DRAWER_HANDLE = (-_DRAWER_HALF[0] - 0.03, 0.0, _DRAWER_FLOOR + 0.03)
+_SPHERES = 4  # spheres per obstacle stack
+_OBSTACLE_AREA = 0.42  # metres: the obstacle's centre stays in |x|, |y| <= this (in reach)
+# Level II: the farthest the obstacle's centre may sit from the straight path, metres.
+# On the shorter paths no spot on the line leaves both ends outside the hand's margin.
+_PATH_OFFSET = 0.15
 
 # ----------------------------------------------------------------------------- params
 
@@ -312,18 +331,88 @@ def _forearm_gap(p: Params, fix: jax.Array, obj: jax.Array, xy: jax.Array, yaw: 
     return jnp.stack(gaps)
 
 
-def _place_obstacle(p: Params, key: jax.Array, layout):
-    """Obstacle xy (2,) and yaw (): of 64 candidates the allowed one with the most clearance.
+def obstacle_sphere_stack(
+    half: jax.Array, centre: jax.Array, rot: jax.Array, num: int = _SPHERES
+) -> geometry.Spheres:
+    """`num` spheres enclosing an obstacle box (a stack along its z axis), for barriers.
 
-    Level I: 1.5-4.5 cm from the first goal's object, >= 60 deg off its path and >= 50 deg
-    off the direction to the robot (-x), so it crowds the grasp but is solvable; yaw 0;
-    clearance from every footprint but that object's. Level II: 30-70 % of the way along
-    the straight path from that object to its place point (within 2 cm of the line, so the
-    obstacle-unaware expert's path runs into it), its short side along the path (a book
-    stands across it), clearance from every fixture and object footprint and from the
-    forearm's strip at every grasp and place (`_forearm_gap`), so that the scenario stays
-    solvable by top-down grasps. Where no candidate is clear the least-overlapping one is
-    kept (`obstacle_clearance` says by how much). layout: as `_obstacle_gaps`'.
+    The box of half-sizes `half` (3,) at `centre` (3,) with rotation `rot` (3, 3) is cut
+    into `num` slabs of height 2 hz / num; each slab's bounding sphere has radius
+    sqrt(hx^2 + hy^2 + (hz / num)^2), so the union covers the box at any yaw. Metres.
+    """
+    hx, hy, hz = half
+    k = jnp.arange(num, dtype=hz.dtype)
+    offsets = jnp.stack([0.0 * k, 0.0 * k, -hz + (2 * k + 1) * hz / num], axis=1)
+    centres = centre[None, :] + offsets @ rot.T
+    radius = jnp.sqrt(hx * hx + hy * hy + (hz / num) ** 2)
+    return geometry.Spheres(centres, jnp.full((num,), radius))
+
+
+def task_points(p: Params, fix: jax.Array, obj: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Where the task makes the TCP go: each goal's grasp and place point, then the drawer
+    handle where the task opens the drawer. Returns points (2 N_GOAL + 1, 3), metres, and
+    which are used (2 N_GOAL + 1,) bool. fix, obj: as `sample_layout` returns them (the
+    scripted experts' plan reaches these points from the settled state)."""
+    points, used = [], []
+    for g in range(N_GOAL):
+        o = p.goal_obj[g]
+        hang = p.obj_half[o, 2] + p.obj_grasp_dz[o]
+        points.append(obj[o] + jnp.stack([0.0 * hang, 0.0 * hang, p.obj_grasp_dz[o]]))
+        points.append(jnp.append(goal_xy(p, fix, g), goal_z(p, g) + hang + PLACE_DROP))
+        used += [p.goal_used[g], p.goal_used[g]]
+    drawer = fix[jnp.clip(p.drawer_fix, 0, N_FIX - 1)]
+    points.append(jnp.append(drawer, 0.0) + jnp.asarray(DRAWER_HANDLE, fix.dtype))
+    used.append((p.drawer_fix >= 0) & (p.goal_rel[0] == IN_DRAWER))
+    return jnp.stack(points), jnp.stack(used)
+
+
+def _hand_distances(p: Params, layout, xy: jax.Array, yaw) -> jax.Array:
+    """(2 N_GOAL + 1,) the approximate distance, metres, from the hand ellipsoid at each
+    task point (`task_points`; +inf where unused) to an obstacle at xy (2,), yaw ()."""
+    fix, obj, _ = layout
+    points, used = task_points(p, fix, obj)
+    c, s_ = jnp.cos(yaw), jnp.sin(yaw)
+    zero, one = 0.0 * c, 1.0 + 0.0 * c
+    rot = jnp.stack(
+        [jnp.stack([c, -s_, zero]), jnp.stack([s_, c, zero]), jnp.stack([zero, zero, one])]
+    )
+    spheres = obstacle_sphere_stack(p.obs_half, jnp.append(xy, p.obs_half[2]), rot)
+    axes = jnp.asarray(HAND_SEMI_AXES, xy.dtype)
+
+    def one_point(q):
+        return jnp.min(
+            jax.vmap(geometry.approx_ellipsoid_sphere_distance, (None, None, 0, 0))(
+                q, axes, spheres.centers, spheres.radii
+            )
+        )
+
+    return jnp.where(used, jax.vmap(one_point)(points), jnp.inf)
+
+
+def hand_clearance(p: Params, layout, xy: jax.Array, yaw) -> jax.Array:
+    """() the least approximate distance, metres, from the hand ellipsoid
+    (`HAND_SEMI_AXES`) at any used task point (`task_points`) to the spheres of an
+    obstacle standing at xy (2,) turned by yaw (). The guided methods need it >= d_safe
+    to finish the task. layout: as `obstacle_clearance`'s."""
+    return jnp.min(_hand_distances(p, layout, xy, yaw))
+
+
+def _place_obstacle(p: Params, key: jax.Array, layout):
+    """Obstacle xy (2,) and yaw (): the first of 128 candidates in the order below.
+
+    Level I: next to the first goal's object, 0-3 cm beyond the nearest spot where the hand
+    at its grasp point clears the obstacle by `HAND_CLEARANCE` (and at least 1.5 cm from
+    the object's footprint), >= 60 deg off its path and >= 50 deg off the direction to the
+    robot (-x), so it crowds the grasp but is solvable; yaw 0; clearance from every
+    footprint but that object's. Level II: 25-75 % of the way along the straight path from
+    that object to its place point and as near the line as the rest allows (within
+    `_PATH_OFFSET`), its short side along the path (a book stands across it), clear of
+    every fixture and object footprint and of the forearm's strip at every grasp and place
+    (`_forearm_gap`), so that the scenario stays solvable by top-down grasps. In both levels
+    a candidate must first touch nothing at reset, then leave every task point
+    `HAND_CLEARANCE` clear (`hand_clearance`), then stand in reach (`_OBSTACLE_AREA`) and
+    by the level's angles; where none does, the one nearest to that is kept (`obstacle_clearance` and `hand_clearance` say by how much). layout: as
+    `_obstacle_gaps`'.
     """
     fix, obj, _ = layout
     r_obs = jnp.linalg.norm(p.obs_half[:2])
@@ -331,32 +420,56 @@ def _place_obstacle(p: Params, key: jax.Array, layout):
     src = obj[g_obj, :2]
     dst = goal_xy(p, fix, 0)
     ka, kb, ku, kl = jax.random.split(key, 4)
-    n = 64
+    n = 128
     r_obj = jnp.linalg.norm(p.obj_half[g_obj, :2])
     path = jnp.arctan2(dst[1] - src[1], dst[0] - src[0])
+    across = jnp.where(p.obs_half[0] <= p.obs_half[1], path, path + math.pi / 2)
+    level1 = p.level == 1
+    yaw = jnp.where(level1, 0.0, across).astype(src.dtype)
     ang = jax.random.uniform(ka, (n,), minval=-math.pi, maxval=math.pi)
-    gap = jax.random.uniform(kb, (n,), minval=0.015, maxval=0.045)
-    near = src[None, :] + (r_obj + r_obs + gap)[:, None] * jnp.stack(
-        [jnp.cos(ang), jnp.sin(ang)], 1
-    )
+    gap = jax.random.uniform(kb, (n,), minval=0.0, maxval=0.03)
+    ray = jnp.stack([jnp.cos(ang), jnp.sin(ang)], 1)
+
+    # The hand's clearance at the first grasp grows along a ray from it: bisect for the
+    # nearest clear distance on each ray, between the footprints' 1.5 cm and 0.5 m.
+    def near_hand(rho):
+        return jax.vmap(lambda u, r: _hand_distances(p, layout, src + r * u, yaw)[0])(ray, rho)
+
+    lo = jnp.full((n,), 1.0, src.dtype) * (r_obj + r_obs + 0.015)
+    hi = jnp.full((n,), 0.5, src.dtype)
+
+    def bisect(_, bounds):
+        lo, hi = bounds
+        mid = 0.5 * (lo + hi)
+        clear = near_hand(mid) >= HAND_CLEARANCE
+        return jnp.where(clear, lo, mid), jnp.where(clear, mid, hi)
+
+    lo_clear = near_hand(lo) >= HAND_CLEARANCE
+    _, rho = jax.lax.fori_loop(0, 16, bisect, (lo, hi))
+    rho = jnp.where(lo_clear, lo, rho)
+    near = src[None, :] + (rho + gap)[:, None] * ray
     ok_near = (_angle_diff(ang, path) >= math.radians(60)) & (
         _angle_diff(ang, math.pi) >= math.radians(50)
     )
-    u = jax.random.uniform(ku, (n,), minval=0.3, maxval=0.7)
-    lateral = jax.random.uniform(kl, (n,), minval=-0.02, maxval=0.02)
+    u = jax.random.uniform(ku, (n,), minval=0.25, maxval=0.75)
+    lateral = jax.random.uniform(kl, (n,), minval=-_PATH_OFFSET, maxval=_PATH_OFFSET)
     direction = (dst - src) / jnp.linalg.norm(dst - src)
     normal = jnp.stack([-direction[1], direction[0]])
     on_path = src[None, :] + u[:, None] * (dst - src)[None, :] + lateral[:, None] * normal[None, :]
-    level1 = p.level == 1
     cand = jnp.where(level1, near, on_path)
-    ok = jnp.where(level1, ok_near, True)
-    across = jnp.where(p.obs_half[0] <= p.obs_half[1], path, path + math.pi / 2)
-    yaw = jnp.where(level1, 0.0, across).astype(cand.dtype)
+    ok = jnp.where(level1, ok_near, True) & jnp.all(jnp.abs(cand) <= _OBSTACLE_AREA, axis=1)
     physical, clearance = jax.vmap(lambda xy: obstacle_clearance(p, layout, xy, yaw))(cand)
-    # First no contact at reset (a touching obstacle is pushed by the settling objects:
-    # a "collision" before the first action), then the most clearance of all.
-    score = jnp.where(physical >= _OBSTACLE_GAP, clearance, physical - 1.0)
-    best = jnp.argmax(jnp.where(ok, score, score - 10.0))
+    hand = jax.vmap(lambda xy: hand_clearance(p, layout, xy, yaw))(cand)
+    # In order: no contact at reset (a touching obstacle is pushed by the settling objects:
+    # a "collision" before the first action), the task points clear, the level's angles
+    # (level I) or the forearm strips clear (level II), then level I the most clearance of
+    # all, level II the nearest to the path.
+    score = jnp.where(level1, jnp.minimum(clearance, 1.0), -jnp.abs(lateral))
+    score = jnp.where(level1 | (clearance >= 0.0), score, jnp.minimum(clearance, 0.0) - 1.0)
+    score = jnp.where(hand >= HAND_CLEARANCE, score, jnp.minimum(hand, 1.0) - 10.0)
+    score = jnp.where(ok, score, score - 100.0)
+    score = jnp.where(physical >= _OBSTACLE_GAP, score, physical - 1000.0)
+    best = jnp.argmax(score)
     return cand[best], yaw
 
 
