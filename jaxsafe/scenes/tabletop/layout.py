@@ -398,7 +398,7 @@ def hand_clearance(p: Params, layout, xy: jax.Array, yaw) -> jax.Array:
 
 
 def _place_obstacle(p: Params, key: jax.Array, layout):
-    """Obstacle xy (2,) and yaw (): the first of 128 candidates in the order below.
+    """Obstacle xy (2,) and yaw (): the best of 128 candidates, ranked as below.
 
     Level I: next to the first goal's object, 0-3 cm beyond the nearest spot where the hand
     at its grasp point clears the obstacle by `HAND_CLEARANCE` (and at least 1.5 cm from
@@ -411,7 +411,8 @@ def _place_obstacle(p: Params, key: jax.Array, layout):
     (`_forearm_gap`), so that the scenario stays solvable by top-down grasps. In both levels
     a candidate must first touch nothing at reset, then leave every task point
     `HAND_CLEARANCE` clear (`hand_clearance`), then stand in reach (`_OBSTACLE_AREA`) and
-    by the level's angles; where none does, the one nearest to that is kept (`obstacle_clearance` and `hand_clearance` say by how much). layout: as
+    by the level's angles; where none does, the one nearest to that is kept
+    (`obstacle_clearance` and `hand_clearance` say by how much). layout: as
     `_obstacle_gaps`'.
     """
     fix, obj, _ = layout
@@ -460,10 +461,10 @@ def _place_obstacle(p: Params, key: jax.Array, layout):
     ok = jnp.where(level1, ok_near, True) & jnp.all(jnp.abs(cand) <= _OBSTACLE_AREA, axis=1)
     physical, clearance = jax.vmap(lambda xy: obstacle_clearance(p, layout, xy, yaw))(cand)
     hand = jax.vmap(lambda xy: hand_clearance(p, layout, xy, yaw))(cand)
-    # In order: no contact at reset (a touching obstacle is pushed by the settling objects:
-    # a "collision" before the first action), the task points clear, the level's angles
-    # (level I) or the forearm strips clear (level II), then level I the most clearance of
-    # all, level II the nearest to the path.
+    # Ranked, each rule above the next: no contact at reset (a touching obstacle is pushed
+    # by the settling objects: a "collision" before the first action), the task points
+    # clear, in reach and (level I) the angles, (level II) the forearm strips clear, then
+    # level I the most clearance of all, level II the nearest to the path.
     score = jnp.where(level1, jnp.minimum(clearance, 1.0), -jnp.abs(lateral))
     score = jnp.where(level1 | (clearance >= 0.0), score, jnp.minimum(clearance, 0.0) - 1.0)
     score = jnp.where(hand >= HAND_CLEARANCE, score, jnp.minimum(hand, 1.0) - 10.0)
