@@ -242,18 +242,17 @@ def _solve_at_full_precision(opts, actions, p0, obstacles, config, predictor, in
         p = problem.Problem(*prob_args)
         pred = rebuild(p.predictor_leaves)
         lo_p, hi_p = problem.box(p)
+        warm = (delta, lam)
         cold = jnp.clip(jnp.zeros_like(delta), lo_p, hi_p)
-        g_cold, jac_cold = problem.linearize(p, pred, opts.mode, cold)
-        starts = ((delta, lam), (cold, problem.cold_multipliers(g_cold, jac_cold, cold)))
 
         def attempt(i, state):
             # The answer's own neighbourhood first; an answer stuck at a poor stationary
             # point of the nonconvex chain (e.g. a chunk aimed at an obstacle's centre,
             # where left and right are equally good) is left from zero instead.
             delta, lam, iters, viol, kkt = state
-            d0 = jnp.where(i == 0, starts[0][0], starts[1][0])
-            l0 = jnp.where(i == 0, starts[0][1], starts[1][1])
-            _, jac = problem.linearize(p, pred, opts.mode, d0)
+            d0 = jnp.where(i == 0, warm[0], cold)
+            g0, jac = problem.linearize(p, pred, opts.mode, d0)
+            l0 = jnp.where(i == 0, warm[1], problem.cold_multipliers(g0, jac, d0))
             d2, l2, it2 = sqp.solve(
                 p, pred, polish_opts, d0, l0, tol, feas_tol, _regulariser(jac, reg_rel)
             )
@@ -264,7 +263,7 @@ def _solve_at_full_precision(opts, actions, p0, obstacles, config, predictor, in
 
         def unconverged(carry):
             i, state = carry
-            return (i < len(starts)) & ~((state[3] <= feas_tol) & (state[4] <= tol))
+            return (i < 2) & ~((state[3] <= feas_tol) & (state[4] <= tol))
 
         _, (delta, lam, iters, viol, kkt) = jax.lax.while_loop(
             unconverged, lambda c: (c[0] + 1, attempt(c[0], c[1])), (0, current)
