@@ -60,7 +60,6 @@ from jaxsafe.scenes.tabletop.layout import (
     DRAWER_HANDLE,
     DRAWER_TRAVEL,
     PARK,
-    PLACE_DROP,
     ROBOT_BASE_XY,
     Params,
     _mat_to_quat,
@@ -71,6 +70,7 @@ from jaxsafe.scenes.tabletop.layout import (
     obstacle_clearance,
     obstacle_sphere_stack,
     sample_layout,
+    task_points,
 )
 from jaxsafe.scenes.tabletop.mjcf import (
     _DRAWER_FLOOR,
@@ -100,7 +100,7 @@ __all__ = [
     "goal_xy",
     "goal_z",
     "make_params",
-    "PLACE_DROP",
+    "task_points",
     "obstacle_clearance",
     "sample_layout",
     "IN_DRAWER",

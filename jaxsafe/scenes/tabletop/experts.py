@@ -106,16 +106,14 @@ def plan(env: tt.Tabletop, state: tt.State, aware: bool) -> Plan:
     ):
         rows.append((pos, grip, hold, has_drawer, nan))
 
+    points, _ = tt.task_points(p, fix, objs)
     for g in range(tt.N_GOAL):
         o = p.goal_obj[g]
         hang = p.obj_half[o, 2] + p.obj_grasp_dz[o]
-        grasp = objs[o] + jnp.stack([0.0 * hang, 0.0 * hang, p.obj_grasp_dz[o]])
-        place_xy = tt.goal_xy(p, fix, g)
-        place_z = tt.goal_z(p, g) + hang + tt.PLACE_DROP
-        place = jnp.concatenate([place_xy, place_z[None]])
+        grasp, place = points[2 * g], points[2 * g + 1]
         if aware:
             z_travel = jnp.maximum(
-                jnp.maximum(grasp[2] + _LIFT, place_z + _ABOVE), obstacle_top + hang + _CLEAR
+                jnp.maximum(grasp[2] + _LIFT, place[2] + _ABOVE), obstacle_top + hang + _CLEAR
             )
             above_grasp = grasp.at[2].set(z_travel)
             lift = above_grasp

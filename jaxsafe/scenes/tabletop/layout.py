@@ -371,12 +371,12 @@ def _hand_distances(p: Params, layout, xy: jax.Array, yaw) -> jax.Array:
     task point (`task_points`; +inf where unused) to an obstacle at xy (2,), yaw ()."""
     fix, obj, _ = layout
     points, used = task_points(p, fix, obj)
-    c, s_ = jnp.cos(yaw), jnp.sin(yaw)
-    zero, one = 0.0 * c, 1.0 + 0.0 * c
-    rot = jnp.stack(
-        [jnp.stack([c, -s_, zero]), jnp.stack([s_, c, zero]), jnp.stack([zero, zero, one])]
+    # The stack runs along the box's z axis, which a yaw leaves vertical: the identity
+    # gives the same spheres.
+    del yaw
+    spheres = obstacle_sphere_stack(
+        p.obs_half, jnp.append(xy, p.obs_half[2]), jnp.eye(3, dtype=xy.dtype)
     )
-    spheres = obstacle_sphere_stack(p.obs_half, jnp.append(xy, p.obs_half[2]), rot)
     axes = jnp.asarray(HAND_SEMI_AXES, xy.dtype)
 
     def one_point(q):
