@@ -2,17 +2,17 @@
 
 On a counter environment (no MJX): every episode runs once, to its own length, its rows
 come back whole and in order, and its outcome lands in its (scenario, episode) cell
-whatever the slot count and block; two processes under `jax.distributed` give the table
-of one.
+whatever the slot count and block; four (forced host) devices, and two processes under
+`jax.distributed`, give the table of one device, rows included.
 
 On the MJX tabletop (the aware expert): an episode's outcome and every step of its state
 are bit for bit the same alone in a pool of one world and inside a larger pool with
 another scenario. Before the pool ran fixed-width groups, the same episode's joint
 positions differed by ~1e-8 after its first step between a pool of 2 worlds and one of 8
-(XLA's CPU fast-math code for a vmapped program depends on its batch width). On 1 and 4
-(forced host) devices the outcomes are the same; the trajectories are not bit for bit
-(XLA optimises the 4-partition program differently; `jaxsafe.bench.pool`'s docstring), so
-that test compares outcomes only."""
+(XLA's CPU fast-math code for a vmapped program depends on its batch width). Across device
+counts MJX trajectories are not bit for bit (XLA optimises the partitioned program
+differently; `jaxsafe.bench.pool`'s docstring), so the device tests use the counter
+environment, whose table is exact."""
 
 import dataclasses
 import functools
@@ -191,6 +191,29 @@ def test_two_processes_give_the_table_of_one():
     assert tables[1] == want  # every process returns the whole table
 
 
+# (slots, block) cases for four devices: one world per device, and three worlds per
+# scenario in blocks of two per device (G = 8 > the 6 worlds: idle worlds in the group).
+_DEVICE_CASES = ((1, None), (3, 2))
+
+_DEVICES_WORKER = """
+import json
+import jax
+jax.config.update("jax_numpy_rank_promotion", "raise")
+assert jax.local_device_count() == 4, jax.local_devices()
+import test_pool
+tables = [test_pool._table(*test_pool._counter_pool(s, b)) for s, b in test_pool._DEVICE_CASES]
+print("TABLE", json.dumps(tables))
+"""
+
+
+def test_four_devices_give_the_table_of_one():
+    flags = "--xla_force_host_platform_device_count=4 --xla_cpu_multi_thread_eigen=false"
+    four = _python(_DEVICES_WORKER, {"XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"})
+    tables = json.loads(_finish(four, 120).split("TABLE ", 1)[1])
+    for (slots, block), table in zip(_DEVICE_CASES, tables, strict=True):
+        assert table == _table(*_counter_pool(slots, block)), (slots, block)
+
+
 # ----------------------------------------------------------------------------- MJX
 
 
@@ -229,34 +252,10 @@ def _expert_pool(alone: bool) -> dict:
     return _table(*out)
 
 
-_DEVICES_WORKER = """
-import json
-import jaxsafe
-jaxsafe.configure_cpu()
-import jax
-jax.config.update("jax_numpy_rank_promotion", "raise")
-assert jax.local_device_count() == 4, jax.local_devices()
-import test_pool
-print("TABLE", json.dumps(test_pool._expert_pool(alone=False)))
-"""
-
-
 @pytest.fixture(scope="module")
 def expert_pools():
-    """The in-process pools, with the 4-device worker running beside them (its compilation
-    takes the machine's other core instead of adding to the test's time)."""
-    flags = "--xla_force_host_platform_device_count=4 --xla_cpu_multi_thread_eigen=false"
-    four = _python(_DEVICES_WORKER, {"XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"})
-    try:
-        yield {
-            "alone": _expert_pool(alone=True),
-            "mixed": _expert_pool(alone=False),
-            "four_devices": four,
-        }
-    finally:
-        if four.poll() is None:
-            four.kill()
-            four.wait()
+    """The aware expert's episodes alone and beside another scenario (one compilation)."""
+    return {"alone": _expert_pool(alone=True), "mixed": _expert_pool(alone=False)}
 
 
 @pytest.mark.slow
@@ -267,10 +266,3 @@ def test_an_episode_does_not_depend_on_its_pool(expert_pools):
     assert min(alone["outcomes"]["steps"][0]) > 100  # real episodes, not an early stop
     for e in range(_EPISODES):  # every step's joint positions and fingers, bit for bit
         assert alone["rows"][f"0,{e}"] == mixed["rows"][f"0,{e}"], e
-
-
-@pytest.mark.slow
-def test_four_devices_give_the_outcomes_of_one(expert_pools):
-    four = json.loads(_finish(expert_pools["four_devices"], 900).split("TABLE ", 1)[1])
-    assert four["outcomes"] == expert_pools["mixed"]["outcomes"]
-    assert sorted(four["rows"]) == sorted(expert_pools["mixed"]["rows"])  # every episode
