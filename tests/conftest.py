@@ -60,7 +60,31 @@ _UNITS = {
     "test_scenes.py": "tabletop",
 }
 
+# The groups that take longest on a 2-core CPU (their tests' durations, compilation
+# included), longest first. Workers take groups in the order they are collected
+# (`--no-loadscope-reorder` in pyproject's addopts; xdist's default order is by number of
+# tests, which put the single-test notebooks last), so starting the long groups first
+# keeps both workers busy to the end. A group not listed keeps its collection order after
+# these; the order only schedules, it checks nothing.
+_LONGEST_FIRST = (
+    "test_solvers.py",
+    "test_sensitivity.py",
+    "tabletop",
+    "test_sampler.py",
+    "point_robot",
+    "test_reliability.py",
+    "sensitivity.ipynb",
+    "test_safelibero.py",
+    "test_trained_policy.py",
+    "test_pool.py",
+)
+
 
 def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(_LONGEST_FIRST)}
+    units = {}
     for item in items:
+        unit = _UNITS.get(item.path.name, item.path.name)
+        units[item.nodeid] = rank.get(unit, len(rank))
         item.add_marker(pytest.mark.xdist_group(_UNITS.get(item.path.name, str(item.path))))
+    items.sort(key=lambda item: units[item.nodeid])  # stable: a group keeps its order
