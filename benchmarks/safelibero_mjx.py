@@ -11,13 +11,21 @@ skips the cells the file already has (also how a second execute count is added).
     python benchmarks/safelibero_mjx.py --methods none,trajectory --episodes 50 --resume
     python benchmarks/safelibero_mjx.py --methods none,trajectory --execute 5 --resume
     python benchmarks/safelibero_mjx.py --scenarios '*_level_II' --episodes 2 --tag cpu_partial
+    python benchmarks/safelibero_mjx.py --merge a/safelibero_mjx.json b/safelibero_mjx.json
+
+`--merge FILE...` writes the union of the files' rows (runs made side by side, one per
+core or per machine, each into its own --out-dir) as one results file, named by --tag as
+a run would be; a cell that several files hold is taken from the last. Each file's
+provenance is kept under "merged_from".
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+from pathlib import Path
 
-from _common import RESULTS, write_results  # noqa: I001  (benchmarks/ is the script's directory)
+from _common import RESULTS, recorded_provenance, write_results  # noqa: I001  (benchmarks/ is the script's directory)
 
 import jaxsafe
 
@@ -31,13 +39,49 @@ def main() -> None:
     safelibero.add_arguments(parser)
     parser.add_argument("--out-dir", default=str(RESULTS), help="results directory")
     parser.add_argument("--note", default="", help="kept in the results' provenance")
+    parser.add_argument(
+        "--merge", nargs="+", default=None, metavar="FILE", help="results JSONs to merge"
+    )
     args = parser.parse_args()
 
     def write(name, payload, table):
         return write_results(name, payload, table, out_dir=args.out_dir, note=args.note)
 
+    if args.merge:
+        merge(args.merge, args.tag, write, args.out_dir)
+        return
     rows = safelibero.main(args, write=write, out_dir=args.out_dir)
     print(f"{len(rows)} rows in {args.out_dir}")
+
+
+def merge(paths, tag, write, out_dir) -> None:
+    """The union of the rows of the results files `paths` (the last file's row where
+    several hold a cell), written as `safelibero_mjx[_<tag>]` in `out_dir`."""
+    cells, timings, sources, protocol = {}, {}, [], None
+    for path in paths:
+        data = json.loads(Path(path).read_text())
+        protocol = protocol or data.get("protocol")
+        timings.update(data.get("timings", {}))
+        sources.append({"file": str(path), **recorded_provenance(data)})
+        for row in data.get("rows", []):
+            cells[safelibero.row_key(row)] = row
+    if not cells:
+        raise SystemExit(f"no rows in {', '.join(map(str, paths))}")
+    rows = list(cells.values())
+    name = "safelibero_mjx" + (f"_{tag}" if tag else "")
+    payload = {
+        "protocol": protocol,
+        "aegis_gamma": safelibero.AEGIS_GAMMA,
+        "timings": timings,
+        "merged_from": sources,
+        "rows": rows,
+    }
+    write(name, payload, safelibero.table_md(rows, "SafeLIBERO-MJX" + (f", {tag}" if tag else "")))
+    shown = safelibero.Protocol().execute
+    if not any(r["execute"] == shown for r in rows):
+        shown = rows[0]["execute"]
+    safelibero.plot(rows, Path(out_dir) / f"{name}.png", execute=shown)
+    print(f"{len(rows)} rows from {len(paths)} files in {out_dir}/{name}.json")
 
 
 if __name__ == "__main__":

@@ -11,7 +11,11 @@ left out of the default run (pyproject's addopts), and run with `pytest -m full_
 or `jaxsafe bench --smoke` on a machine that affords it."""
 
 import argparse
+import importlib.util
+import json
 import math
+import sys
+from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
@@ -195,3 +199,42 @@ def test_reduced_smoke_run_of_every_method(tmp_path):
     assert "Obstacle-free" in table
     png = sl.plot(rows, tmp_path / "fig.png")
     assert png.stat().st_size > 0
+
+
+def test_merge_takes_the_union_of_cells_and_the_last_file_for_shared_ones(tmp_path):
+    """`benchmarks/safelibero_mjx.py --merge`: runs made side by side into their own
+    directories become one results file (table, figure, every source's provenance)."""
+    bench = Path(__file__).resolve().parents[1] / "benchmarks"
+    sys.path.insert(0, str(bench))  # the script imports benchmarks/_common
+    try:
+        spec = importlib.util.spec_from_file_location("safelibero_mjx", bench / "safelibero_mjx.py")
+        script = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(script)
+    finally:
+        sys.path.remove(str(bench))
+    # Real rows (every field the table and the figure read), from a committed result.
+    committed = sorted((bench / "results").glob("safelibero_mjx*.json"))
+    assert committed, "no committed SafeLIBERO-MJX result to take rows from"
+    source = json.loads(committed[0].read_text())
+    rows = source["rows"]
+    assert len(rows) >= 4
+    first, second = dict(source, rows=rows[: len(rows) // 2 + 1]), dict(source)
+    changed = dict(rows[len(rows) // 2], success=-1.0)  # a cell both files hold
+    second["rows"] = [changed, *rows[len(rows) // 2 + 1 :]]
+    paths = []
+    for i, data in enumerate((first, second)):
+        paths.append(tmp_path / f"run{i}.json")
+        paths[-1].write_text(json.dumps(data))
+    written = {}
+
+    def write(name, payload, table):
+        written.update(name=name, payload=payload, table=table)
+
+    script.merge(paths, "merged", write, tmp_path)
+    merged = written["payload"]["rows"]
+    assert written["name"] == "safelibero_mjx_merged"
+    assert sorted(map(sl.row_key, merged)) == sorted(map(sl.row_key, rows))  # every cell once
+    assert [r for r in merged if sl.row_key(r) == sl.row_key(changed)] == [changed]
+    assert [s["file"] for s in written["payload"]["merged_from"]] == list(map(str, paths))
+    assert "| method |" in written["table"]
+    assert (tmp_path / "safelibero_mjx_merged.png").stat().st_size > 0

@@ -88,6 +88,7 @@ __all__ = [
     "action_box",
     "jobs",
     "run_cells",
+    "row_key",
     "summarize",
     "wilson",
     "table_md",
@@ -663,7 +664,8 @@ def plot(rows: Sequence[dict], path: str | Path, execute: int | None = None) -> 
 # ----------------------------------------------------------------------------- the run
 
 
-def _row_key(r: dict) -> tuple:
+def row_key(r: dict) -> tuple:
+    """A row's cell: what `--resume` and merging match rows by."""
     return (r["method"], r["scenario"], r["level"] == "free", r["execute"], r["episodes"],
             r.get("seed", 0), r.get("step_limit"))  # fmt: skip
 
@@ -697,7 +699,7 @@ def run(
     from jaxsafe.scenes.tabletop.suites import SUITES
 
     rows = list(done)
-    have = {_row_key(r) for r in rows}
+    have = {row_key(r) for r in rows}
 
     def todo(method):
         return [
