@@ -546,14 +546,16 @@ def _pct(x):
 def table_md(rows: Sequence[dict], title: str, execute: int | None = None) -> str:
     """Markdown: the paper's Table 1 (method x {CAR, TSR, ETS} x suite in its order,
     average over the obstacle scenes), the obstacle-free rows, and one line per (method,
-    task, level)."""
+    task, level); one section per execute count, the protocol's (`Protocol().execute`)
+    first."""
     SUITES = PAPER_SUITES  # noqa: N806
 
     rows = [r for r in rows if execute is None or r["execute"] == execute]
     methods = [m for m in METHODS if any(r["method"] == m for r in rows)]
     methods += sorted({r["method"] for r in rows} - set(methods))
     out = [f"# {title}", ""]
-    for exe in sorted({r["execute"] for r in rows}):
+    shown_first = Protocol().execute
+    for exe in sorted({r["execute"] for r in rows}, key=lambda e: (e != shown_first, e)):
         sel = [r for r in rows if r["execute"] == exe]
         out += [
             f"## {exe} actions executed per chunk",
