@@ -77,9 +77,7 @@ def merge(paths, tag, write, out_dir) -> None:
         "rows": rows,
     }
     write(name, payload, safelibero.table_md(rows, "SafeLIBERO-MJX" + (f", {tag}" if tag else "")))
-    shown = safelibero.Protocol().execute
-    if not any(r["execute"] == shown for r in rows):
-        shown = rows[0]["execute"]
+    shown = safelibero.figure_execute(rows, rows[0]["execute"])
     safelibero.plot(rows, Path(out_dir) / f"{name}.png", execute=shown)
     print(f"{len(rows)} rows from {len(paths)} files in {out_dir}/{name}.json")
 

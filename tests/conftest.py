@@ -82,9 +82,7 @@ _LONGEST_FIRST = (
 
 def pytest_collection_modifyitems(config, items):
     rank = {name: i for i, name in enumerate(_LONGEST_FIRST)}
-    units = {}
     for item in items:
-        unit = _UNITS.get(item.path.name, item.path.name)
-        units[item.nodeid] = rank.get(unit, len(rank))
         item.add_marker(pytest.mark.xdist_group(_UNITS.get(item.path.name, str(item.path))))
-    items.sort(key=lambda item: units[item.nodeid])  # stable: a group keeps its order
+    # Stable: a group keeps its order.
+    items.sort(key=lambda item: rank.get(_UNITS.get(item.path.name, item.path.name), len(rank)))

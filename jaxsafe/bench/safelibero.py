@@ -88,6 +88,7 @@ __all__ = [
     "action_box",
     "jobs",
     "run_cells",
+    "figure_execute",
     "row_key",
     "summarize",
     "wilson",
@@ -610,6 +611,13 @@ def table_md(rows: Sequence[dict], title: str, execute: int | None = None) -> st
     return "\n".join(out)
 
 
+def figure_execute(rows: Sequence[dict], fallback: int) -> int:
+    """The execute count the figure shows: the Table-1 setting (`Protocol().execute`)
+    when `rows` have it, else `fallback`."""
+    shown = Protocol().execute
+    return shown if any(r["execute"] == shown for r in rows) else fallback
+
+
 def plot(rows: Sequence[dict], path: str | Path, execute: int | None = None) -> Path:
     """CAR against TSR per method and suite (obstacle scenes), 95 % Wilson intervals."""
     import matplotlib
@@ -890,11 +898,7 @@ def main(
             title += f", {args.tag}"
         table = table_md(rows, title)
         write(name, payload, table)
-        # The figure shows the Table-1 setting (the default execute count) when it is there.
-        shown = Protocol().execute
-        if not any(r["execute"] == shown for r in rows):
-            shown = protocol.execute
-        plot(rows, out_dir / f"{name}.png", execute=shown)
+        plot(rows, out_dir / f"{name}.png", execute=figure_execute(rows, protocol.execute))
 
     rows, _ = run(
         policy,
