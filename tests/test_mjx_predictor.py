@@ -219,26 +219,32 @@ def test_gradients_through_rollout_match_finite_differences(env, state0, x64):
 
 _REFERENCE = textwrap.dedent(
     """
-    import json, sys
+    import json, os, sys
     import jax, jax.numpy as jnp, numpy as np
     import jaxsafe.scenes as scenes
     from jaxsafe.dynamics.mjx import MJXPredictor
     env = scenes.make("spatial_1_level_I")
-    state = env.reset(0)
+    # The start state is the parent's (its leaves in an npz, the structure from tracing
+    # reset without compiling it): only the predictor runs under the default flags.
+    leaves = np.load(sys.argv[1])
+    structure = jax.tree.structure(jax.eval_shape(env.reset, 0))
+    state = jax.tree.unflatten(structure, [leaves[f"l{i}"] for i in range(len(leaves.files))])
     rng = np.random.default_rng(7)
     a = rng.uniform(-1, 1, (6, 7)); a[:, 6] = -1
     p = jax.jit(MJXPredictor.from_env(env))(jnp.asarray(a, jnp.float32), state)
-    import os
     print(json.dumps({"flags": os.environ.get("XLA_FLAGS", ""), "p": np.asarray(p).tolist()}))
     """
 )
 
 
-def test_fast_math_matches_default_flags(env, state0, predict):
-    """The predictor under XLA's default CPU flags (a subprocess) equals the fast-math one."""
+def test_fast_math_matches_default_flags(env, state0, predict, tmp_path):
+    """The predictor under XLA's default CPU flags (a subprocess) equals the fast-math one,
+    from the same start state."""
+    leaves = tmp_path / "state0.npz"
+    np.savez(leaves, **{f"l{i}": np.asarray(x) for i, x in enumerate(jax.tree.leaves(state0))})
     env_vars = dict(os.environ, XLA_FLAGS="", JAX_PLATFORMS="cpu")
     out = subprocess.run(
-        [sys.executable, "-c", _REFERENCE],
+        [sys.executable, "-c", _REFERENCE, str(leaves)],
         env=env_vars,
         capture_output=True,
         text=True,

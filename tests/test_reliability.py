@@ -721,7 +721,8 @@ def test_float32_agrees_with_float64(x64):
 
 
 # ----------------------------------------------------------------------------------------
-# 5. Same key, same bits on 1 and on 4 (forced host) devices.
+# 5. Same key, the same answers to the solver's tolerance on 1 and on 4 (forced host)
+# devices.
 
 _SHARDED = textwrap.dedent(
     """
@@ -736,24 +737,19 @@ _SHARDED = textwrap.dedent(
     assert jax.device_count() == 4, jax.devices()
     run = jax.jit(jax.vmap(T._lane))
     batch = T._clean_batch()
-    single = run(**batch)
     # Auto axes: the compiler propagates the batch sharding (the solver's gathers need no
     # sharding annotations, as they would with explicit axes).
     mesh = jax.make_mesh((4,), ("batch",), axis_types=(jax.sharding.AxisType.Auto,))
     spread = jax.device_put(batch, NamedSharding(mesh, PartitionSpec("batch")))
     sharded = run(**spread)
     assert len(sharded.actions.sharding.device_set) == 4
-    np.savez(
-        sys.argv[2],
-        **{"single_" + f: np.asarray(getattr(single, f)) for f in T.FIELDS},
-        **{"sharded_" + f: np.asarray(getattr(sharded, f)) for f in T.FIELDS},
-    )
+    np.savez(sys.argv[2], **{f: np.asarray(getattr(sharded, f)) for f in T.FIELDS})
     """
 )
 FIELDS = ("actions", "min_barrier", "correction_norm", "solver_status", "max_violation", "status")
 
 
-def test_sharded_over_four_devices_agrees(tmp_path):
+def test_sharded_over_four_devices_agrees(lanes, tmp_path):
     # Not bit-identical (found here): the SPMD-partitioned program is compiled and
     # vectorised differently from the one-device program (and a one-device batch of 2
     # differs from one of 8 the same way), so float32 rounding differs at the ulp level,
@@ -775,16 +771,18 @@ def test_sharded_over_four_devices_agrees(tmp_path):
         timeout=600,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
-    got = np.load(path)
+    sharded = np.load(path)
+    single = lanes[1]  # the same program on this process's one device
     # The final status must agree; an intermediate step's MAX_ITERS vs INFEASIBLE is a
     # threshold test at feas_tol and may flip with rounding (seen once in 80).
-    np.testing.assert_array_equal(got["sharded_status"], got["single_status"])
-    norm = got["single_correction_norm"]
+    np.testing.assert_array_equal(sharded["status"], np.asarray(single.status))
+    norm = np.asarray(single.correction_norm)
     assert np.max(norm) > 0  # the lanes were corrected
     band = N * np.sqrt(3 * H) * 1e-4 * (1 + np.max(norm))
-    diff = np.abs(got["sharded_actions"] - got["single_actions"])
+    diff = np.abs(sharded["actions"] - np.asarray(single.actions))
     assert np.max(diff) <= band, (np.max(diff), band)
     # The agreement check means something only if the lanes are farther apart than the
     # band: lanes more than 2 x band apart cannot be swapped and stay within it.
-    lanes_apart = np.abs(got["single_actions"][:, None] - got["single_actions"][None])
+    actions = np.asarray(single.actions)
+    lanes_apart = np.abs(actions[:, None] - actions[None])
     assert np.min(lanes_apart.max(axis=(2, 3)) + np.eye(LANES) * 1e9) > 2 * band
