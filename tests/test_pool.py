@@ -5,17 +5,13 @@ come back whole and in order, and its outcome lands in its (scenario, episode) c
 whatever the slot count and block; four (forced host) devices, and two processes under
 `jax.distributed`, give the table of one device, rows included.
 
-On the MJX tabletop (the aware expert): an episode's outcome and every step of its state
-are bit for bit the same alone in a pool of one world and inside a larger pool with
-another scenario. Before the pool ran fixed-width groups, the same episode's joint
-positions differed by ~1e-8 after its first step between a pool of 2 worlds and one of 8
-(XLA's CPU fast-math code for a vmapped program depends on its batch width). Across device
-counts MJX trajectories are not bit for bit (XLA optimises the partitioned program
-differently; `jaxsafe.bench.pool`'s docstring), so the device tests use the counter
-environment, whose table is exact."""
+On the MJX tabletop, that an episode gives the same floats whatever shares its pool is
+tested on the benchmark's own program (tests/test_safelibero.py, which compiles it once
+for its smoke run). Across device counts MJX trajectories are not bit for bit (XLA
+optimises the partitioned program differently; `jaxsafe.bench.pool`'s docstring), so the
+device tests use the counter environment, whose table is exact."""
 
 import dataclasses
-import functools
 import hashlib
 import json
 import os
@@ -32,7 +28,6 @@ import numpy as np
 import pytest
 
 from jaxsafe.bench import pool
-from jaxsafe.scenes.tabletop import experts
 
 _HERE = Path(__file__).resolve().parent
 
@@ -166,7 +161,6 @@ import json, sys
 import jax
 jax.config.update("jax_platforms", "cpu")
 from jaxsafe.bench import pool
-from jaxsafe.scenes.tabletop import experts
 pool.init_distributed(f"localhost:{sys.argv[1]}", 2, int(sys.argv[2]))
 import test_pool
 out, rows = test_pool._counter_pool(slots=1, distributed=True)
@@ -212,57 +206,3 @@ def test_four_devices_give_the_table_of_one():
     tables = json.loads(_finish(four, 120).split("TABLE ", 1)[1])
     for (slots, block), table in zip(_DEVICE_CASES, tables, strict=True):
         assert table == _table(*_counter_pool(slots, block)), (slots, block)
-
-
-# ----------------------------------------------------------------------------- MJX
-
-
-_SCENARIO = "spatial_4_level_II"
-_PARTNER = "object_1_level_I"
-_EPISODES = 2
-
-
-_EXPERT_BEGIN, _EXPERT_SEGMENT = experts.episode(
-    aware=True, record=lambda s: {"qpos": s.data.qpos, "fingers": s.fingers}
-)
-
-
-@functools.cache
-def _env(name: str):
-    import jaxsafe.scenes as scenes
-
-    return scenes.make(name)
-
-
-def _expert_pool(alone: bool) -> dict:
-    """The aware expert's episodes 0, 1 of `_SCENARIO` alone (one world) or beside
-    `_PARTNER` (four worlds), as a `_table`."""
-    # One env object as the first of both pools: the pool's compiled groups are cached by
-    # it, so both pools share one compilation.
-    envs = [_env(_SCENARIO)] if alone else [_env(_SCENARIO), _env(_PARTNER)]
-    out = pool.run(
-        envs,
-        _EPISODES,
-        _EXPERT_BEGIN,
-        _EXPERT_SEGMENT,
-        slots=1 if alone else 2,
-        keep_rows=True,
-        progress=False,
-    )
-    return _table(*out)
-
-
-@pytest.fixture(scope="module")
-def expert_pools():
-    """The aware expert's episodes alone and beside another scenario (one compilation)."""
-    return {"alone": _expert_pool(alone=True), "mixed": _expert_pool(alone=False)}
-
-
-@pytest.mark.slow
-def test_an_episode_does_not_depend_on_its_pool(expert_pools):
-    alone, mixed = expert_pools["alone"], expert_pools["mixed"]
-    for f in pool.OUTCOMES:
-        assert alone["outcomes"][f][0] == mixed["outcomes"][f][0], f
-    assert min(alone["outcomes"]["steps"][0]) > 100  # real episodes, not an early stop
-    for e in range(_EPISODES):  # every step's joint positions and fingers, bit for bit
-        assert alone["rows"][f"0,{e}"] == mixed["rows"][f"0,{e}"], e

@@ -104,26 +104,38 @@ def test_bench_cli_parses_the_options():
     assert args.smoke and args.resume and args.methods == "none,aegis"
 
 
-@pytest.mark.slow
-def test_smoke_run_of_the_unguided_and_filtered_methods(tmp_path):
-    """none and aegis on one level-II scene, one episode of 16 steps, plus none's
-    obstacle-free cell: one pool, one compiled program. A d_safe of 0.08 m makes the
-    barriers bind within the first steps (the spheres enclosing the obstacle start
-    0.06-0.12 m from the arm), so the filter must correct some executed action."""
+# The suite's smoke configuration: none and aegis on one level-II scene, one episode of
+# 16 steps, in one pool and one compiled program. A d_safe of 0.08 m makes the barriers
+# bind within the first steps (the spheres enclosing the obstacle start 0.06-0.12 m from
+# the arm), so the filter must correct some executed action.
+_SMOKE_METHODS = ("none", "aegis")
+_SMOKE_PROTOCOL = sl.Protocol(step_limit=16, slots=1, d_safe=0.08)
+
+
+def _smoke_run(free_tasks):
     from jaxsafe.policies import trained
 
-    methods = ("none", "aegis")
-    protocol = sl.Protocol(step_limit=16, slots=1, d_safe=0.08)
-    rows, timings = sl.run(
+    return sl.run(
         trained.load_default(),
-        methods,
+        _SMOKE_METHODS,
         ["spatial_1_level_II"],
         1,
-        protocol,
-        free_tasks=["spatial_1"],
+        _SMOKE_PROTOCOL,
+        free_tasks=free_tasks,
         fused=True,
         progress=False,
     )
+
+
+@pytest.fixture(scope="module")
+def smoke():
+    """The smoke run with none's obstacle-free cell: three worlds in the pool."""
+    return _smoke_run(["spatial_1"])
+
+
+@pytest.mark.slow
+def test_smoke_run_of_the_unguided_and_filtered_methods(smoke, tmp_path):
+    rows, timings = smoke
     assert len(timings) == 1
     by = {(r["method"], r["level"]): r for r in rows}
     assert set(by) == {("none", "II"), ("aegis", "II"), ("none", "free")}
@@ -137,10 +149,31 @@ def test_smoke_run_of_the_unguided_and_filtered_methods(tmp_path):
     assert r["executed_corrections_active"] > 0
     table = sl.table_md(rows, "smoke")
     assert "| method | metric | Spatial | Goal | Object | Long | average |" in table
-    for m in methods:
+    for m in _SMOKE_METHODS:
         assert f"| {m} | CAR |" in table and f"| {m} | TSR |" in table
     png = sl.plot(rows, tmp_path / "fig.png")
     assert png.stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_an_episode_does_not_depend_on_its_pool(smoke):
+    """The level-II episodes of both methods in a pool of two worlds (no obstacle-free
+    cell) give the rows they gave in the pool of three, every float bit for bit: the
+    policy, the filter and the MJX scene run in fixed-width groups, so what else shares
+    the pool changes nothing (the same compiled program, so no second compilation). A
+    pool that vmapped all its worlds at once would differ here: XLA's CPU fast-math code
+    for a vmapped program depends on the batch width (float32 joint positions ~1e-8
+    apart after one step between 2 and 8 worlds)."""
+    rows, _ = _smoke_run(())
+    assert {(r["method"], r["level"]) for r in rows} == {("none", "II"), ("aegis", "II")}
+    mixed = {(r["method"], r["level"]): r for r in smoke[0]}
+
+    def outcome(r):
+        return {k: v for k, v in r.items() if k != "seconds_per_chunk"}
+
+    for r in rows:
+        assert outcome(r) == outcome(mixed[r["method"], r["level"]]), r["method"]
+    assert any(r["mean_correction_norm"] > 0 for r in rows)  # the filter acted
 
 
 @pytest.mark.slow
