@@ -277,6 +277,13 @@ def main(argv=None):
     parser.add_argument("--starts", type=int, default=4, help="random SLSQP starts beyond 0")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--min-time", type=float, default=1.0, help="seconds per timing")
+    parser.add_argument(
+        "--rounds",
+        type=int,
+        default=5,
+        help="timings of SLSQP and of each batch size; the tables give their medians and the "
+        "speed-up's range over the rounds",
+    )
     parser.add_argument("--out", default=None, help="output stem (default: results/..._<backend>)")
     parser.add_argument(
         "--note", default="", help="what else ran on the machine (recorded with the results)"
@@ -328,14 +335,25 @@ def main(argv=None):
                 if violation_np(xs, inst, gamma, d_safe) <= 1e-6:
                     cands.append(float(xs @ xs))
             best.append(min(cands) if cands else np.inf)
+        # Further rounds of the reference's timing (from zero, as the first): the machine's
+        # speed drifts by tens of percent over minutes, so one timing of either side is
+        # not a ratio to quote.
+        ref_rates = [len(instances) / ref_time]
+        for _ in range(args.rounds - 1):
+            t0 = time.perf_counter()
+            for inst in instances:
+                slsqp(inst, gamma, d_safe)
+            ref_rates.append(len(instances) / (time.perf_counter() - t0))
+        ref_rate = float(np.median(ref_rates))
         solved = np.array([r["solved"] for r in ref])
         ref_obj = np.array([r["obj"] for r in ref])
         best = np.array(best)
         entry = dict(
             slsqp=dict(
                 solved=float(solved.mean()),
-                rate_per_s=len(instances) / ref_time,
-                ms_per_solve=1e3 * ref_time / len(instances),
+                rate_per_s=ref_rate,
+                rate_per_s_rounds=ref_rates,
+                ms_per_solve=1e3 / ref_rate,
                 nit_median=float(np.median(ref_nit)),
             ),
             methods={},
@@ -379,9 +397,17 @@ def main(argv=None):
                     throughput={},
                 )
                 for bs in args.batch_sizes if setting in args.throughput_settings else []:
-                    rate = _throughput(fn, instances, bs, dtype, args.min_time)
+                    rates = [
+                        _throughput(fn, instances, bs, dtype, args.min_time)
+                        for _ in range(args.rounds)
+                    ]
+                    rate = float(np.median(rates))
                     row["throughput"][str(bs)] = dict(
-                        per_s=rate, speedup_vs_slsqp=rate / entry["slsqp"]["rate_per_s"]
+                        per_s=rate,
+                        per_s_rounds=rates,
+                        speedup_vs_slsqp=rate / ref_rate,
+                        # Every round of ours against every round of SLSQP's.
+                        speedup_range=[min(rates) / max(ref_rates), max(rates) / min(ref_rates)],
                     )
                     print(f"{setting} {method} {dtype_name} batch {bs}: {rate:,.0f}/s", flush=True)
                 entry["methods"][f"{method}/{dtype_name}"] = row
@@ -404,8 +430,23 @@ def main(argv=None):
     print(path.with_suffix(".md").read_text())
 
 
+def _rate_cell(c):
+    """'rate (ratio x)', with the ratio's range over the rounds when there were several."""
+    text = f"{c['per_s']:,.0f} ({c['speedup_vs_slsqp']:.1f}x"
+    lo_hi = c.get("speedup_range")
+    if lo_hi and len(c.get("per_s_rounds", ())) > 1:
+        text += f"; {lo_hi[0]:.0f}-{lo_hi[1]:.0f}x"
+    return text + ")"
+
+
 def _markdown(report, batch_sizes):
     lines = []
+    rounds = report["args"].get("rounds", 1)
+    if rounds > 1:
+        lines.append(
+            f"Rates are medians of {rounds} timings (SLSQP's too); the ranges put every "
+            "timing of ours against every timing of SLSQP's.\n"
+        )
     cols = " | ".join(f"batch {b} /s (x SLSQP)" for b in batch_sizes)
     lines.append(
         f"| setting | solver | feasible | obj <= 1.01 SLSQP | obj <= 1.02 best | median ratio "
@@ -421,9 +462,7 @@ def _markdown(report, batch_sizes):
         )
         for name, r in entry["methods"].items():
             cells = [r["throughput"].get(str(b)) for b in batch_sizes]
-            tp = " | ".join(
-                f"{c['per_s']:,.0f} ({c['speedup_vs_slsqp']:.1f}x)" if c else "-" for c in cells
-            )
+            tp = " | ".join(_rate_cell(c) if c else "-" for c in cells)
             lines.append(
                 f"| {setting} | {name} | {r['feasible_on_solved']:.1%} (<= {r['feas_tol_m']:g} m) "
                 f"| {r['obj_le_1p01_slsqp']:.1%} | {r['obj_le_1p02_best']:.1%} "
