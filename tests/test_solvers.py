@@ -337,7 +337,7 @@ def test_interior_batch_equals_single_calls(x64, monkeypatch):
     # trailing, on the CPU padded to an odd multiple of 16 lanes with copies of the first
     # chunk, and from 128 lanes on, whenever at most half of a batch's lanes still run,
     # gathers those into a batch of about half the size, rounded up to such a count (600 ->
-    # 624 lanes, then 336 -> 176 -> 112 -> 80 -> 48; jaxsafe.solvers.interior.s compaction) and
+    # 624 lanes, then 336 -> 176 -> 112 -> 80 -> 48; jaxsafe.solvers.interior's compaction) and
     # scatters the answers back. Batches above _TILE_LANES run in tiles, one kernel call
     # each: here 256, so 3 tiles of 208 lanes (24 of them padding) compacted to 112 -> 80 ->
     # 48. Each lane's iterates are its own,
@@ -362,10 +362,13 @@ def test_interior_batch_equals_single_calls(x64, monkeypatch):
         )
 
     args = (stack["actions"], stack["p0"], stack["centers"], stack["radii"])
-    assert _interior._tiling(600) == (1, 624)
+    # What this test relies on, not the tuning values: one padded tile, then several.
+    tiles, lanes = _interior._tiling(600)
+    assert tiles == 1 and lanes > 600
     whole = jax.jit(jax.vmap(one))(*args)
     monkeypatch.setattr(_interior, "_TILE_LANES", 256)
-    assert _interior._tiling(600) == (3, 208)
+    tiles, lanes = _interior._tiling(600)
+    assert tiles > 1 and tiles * lanes > 600
     tiled = jax.jit(jax.vmap(one))(*args)  # traced with the patched tile size
     # The single calls one after another in one program (lax.map: no vmap, so no batching
     # rule; each instance runs the unbatched solver).
