@@ -714,6 +714,20 @@ def test_dense_methods_serve_an_arm_predictor(x64, method, mode):
     assert float(jnp.linalg.norm(fixed.delta)) > 0
 
 
+def test_interior_keeps_stepping_where_the_newton_matrix_nears_float32_limits():
+    # Found on the solver benchmark's 1,000 paper instances (seed 0): near the end of these
+    # solves the active rows' lam / s passed 1e6, the float32 block Cholesky failed, and
+    # every later step failed the same way, so the lane kept its iterate a little above
+    # the KKT tolerance to the end of any budget (200 iterations included). With the CBF
+    # rows' slacks floored at lam / 1e5 each converges by itself, without the fallbacks.
+    stuck = [ref.make_instances(1000, "paper", 0)[i] for i in (190, 541, 712)]
+    solve = _jit(method=jaxsafe.solvers.Interior(max_iters=200))
+    for inst in stuck:
+        out = solve(*_problem(inst, jnp.float32))
+        assert int(out.status) == Status.SUCCESS, (int(out.status), float(out.kkt_residual))
+        assert int(out.iterations) < 200
+
+
 def test_chunks_aimed_at_an_obstacle_centre_converge():
     # A straight chunk aimed at a sphere's centre is the chain's symmetric case: passing
     # left and right are equally good, and a method can stop at a poor stationary point

@@ -62,6 +62,17 @@ __all__ = ["Interior", "solve"]
 _TAU = 0.995
 _MU0 = 1.0
 _SLACK_FLOOR = 1.0
+# The largest barrier weight lam / s of a CBF row in a float32 Newton matrix. Near the end
+# the active rows' slacks shrink towards mu_min / lam, and once lam / s nears float32's
+# resolution the block Cholesky's Schur complements (differences of numbers that large)
+# lose every digit: the step is not finite, the lane keeps its iterate, and every later
+# step is the same failed step, so the lane sits a little above the KKT tolerance until its
+# budget runs out. Flooring those slacks at lam / _SIGMA_MAX_F32 keeps the matrix
+# factorable; the residual g - s carries the difference, so Newton still drives the row to
+# its boundary. The bound rows only add to the diagonal and keep their exact weights (a
+# floor there let an infeasible chunk's iterates leave the box); float64's finer
+# resolution leaves its solves as they were (docs/solvers.md).
+_SIGMA_MAX_F32 = 1e5
 # The first iterations take Gauss-Newton steps (no Lagrangian curvature): with the cold
 # start's multipliers the curvature's Newton steps overshoot (iterates 10-1000x the final
 # objective on the paper's instances) and settle in another local optimum more often than
@@ -622,6 +633,8 @@ def _solve_lanes(
             # Slack reset: a row the step left more satisfied than its slack says gets it back.
             s0 = _tmap(jnp.maximum, state.s, g)
             lam = state.lam
+            if dtype == jnp.float32:
+                s0 = (jnp.maximum(s0[0], lam[0] / _SIGMA_MAX_F32),) + tuple(s0[1:])
             sigma = _tmap(jnp.divide, lam, s0)
             diag, sub, curvature = _newton_blocks(ch, st, a, curv, sigma, lam)
             use_curvature = ch.warm | (state.k >= _GAUSS_NEWTON_ITERS)
