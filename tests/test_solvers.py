@@ -728,6 +728,29 @@ def test_interior_keeps_stepping_where_the_newton_matrix_nears_float32_limits():
         assert int(out.iterations) < 200
 
 
+def test_fallbacks_finish_the_lanes_the_interior_point_leaves_near_the_optimum():
+    # Found on the solver benchmark's 1,000 paper instances (seed 0, float32): these four
+    # are the ones the interior point leaves unconverged at its budget of 20 iterations in
+    # the benchmark's batch (single calls differ in the last bits; on 139 the Newton steps
+    # with the Lagrangian's curvature cycle without converging, even with 200). The
+    # default's fallbacks (Gauss-Newton interior steps from that answer, then SQP) must
+    # converge every one, near the optimum: within 1 % of SLSQP's objective in float64 from
+    # zero (the benchmark's quality bar), where a farther local optimum of the nonconvex
+    # chain would be several percent off (7 % for 897 from a cold Gauss-Newton start).
+    instances = ref.make_instances(1000, "paper", 0)
+    bare, default = _jit(), _jit(polish=True)
+    for i in (139, 633, 640, 897):
+        args = _problem(instances[i], jnp.float32)
+        if i == 139:
+            assert int(bare(*args).status) == Status.MAX_ITERS
+        out = default(*args)
+        assert int(out.status) == Status.SUCCESS, (i, int(out.status))
+        x, ok, _ = ref.slsqp(instances[i], 0.9, 0.01, maxiter=200)
+        assert ok, i
+        got = float(np.sum(np.asarray(out.delta, np.float64) ** 2))
+        assert got <= 1.01 * float(x @ x), (i, got, float(x @ x))
+
+
 def test_chunks_aimed_at_an_obstacle_centre_converge():
     # A straight chunk aimed at a sphere's centre is the chain's symmetric case: passing
     # left and right are equally good, and a method can stop at a poor stationary point

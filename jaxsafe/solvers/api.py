@@ -36,6 +36,11 @@ _DENSE_DEFAULT = "auglag"
 # chains of active rows, a chunk aimed at an obstacle's centre), on which SQP converges
 # only linearly in float32; it runs on those chunks alone (tests/test_solvers.py).
 _POLISH = sqp.SQP(max_iters=100)
+# Before SQP, the banded method's chunks get its Gauss-Newton steps (no Lagrangian
+# curvature) from their unconverged answer: on the few chunks where the curvature's Newton
+# steps cycle without converging, these converge linearly, and at a fraction of SQP's cost
+# per chunk (docs/solvers.md).
+_GAUSS_NEWTON = interior.Interior(max_iters=60, curvature=False)
 
 
 def resolve_method(method, predictor):
@@ -228,6 +233,22 @@ def _solve_at_full_precision(opts, actions, p0, obstacles, config, predictor, in
     polish_opts = opts._replace(
         method=_POLISH.resolved(opts.has_bound), max_iters=_POLISH.max_iters, polish=False
     )
+    gn_opts = opts._replace(method=_GAUSS_NEWTON, max_iters=_GAUSS_NEWTON.max_iters, polish=False)
+
+    def gauss_newton(p, pred, current):
+        """The banded method's Gauss-Newton steps from an unconverged answer (warm)."""
+        delta, lam = current[:2]
+        return _SOLVE[_GAUSS_NEWTON.name](p, pred, gn_opts, delta, lam, tol, feas_tol, None)
+
+    def _keep_better(state, attempt):
+        """`attempt` where it converged, or is feasible where `state` is not; `state`
+        otherwise. Iterations add up."""
+        delta, lam, iters, viol, kkt = state
+        d2, l2, it2, v2, k2 = attempt
+        ok2 = v2 <= feas_tol
+        better = (ok2 & (k2 <= tol)) | (ok2 & (viol > feas_tol))
+        pick = lambda new, old: jnp.where(better, new, old)  # noqa: E731
+        return pick(d2, delta), pick(l2, lam), iters + it2, pick(v2, viol), pick(k2, kkt)
 
     def primary(p, pred, z0, reg):
         out = solver(p, pred, opts, z0[0], z0[1], tol, feas_tol, reg)
@@ -236,11 +257,14 @@ def _solve_at_full_precision(opts, actions, p0, obstacles, config, predictor, in
         return out + _measures(p, pred, opts.mode, out[0], out[1])
 
     def polish(current, prob_args):
-        """SQP from the unconverged answer, then SQP from a cold start; then, if still
-        infeasible, `restore`."""
-        delta, lam, iters, viol, kkt = current
+        """For the banded method, its Gauss-Newton variant from the unconverged answer;
+        then SQP from that answer, then SQP from a cold start; then, if still infeasible,
+        `restore`."""
         p = problem.Problem(*prob_args)
         pred = rebuild(p.predictor_leaves)
+        if banded:
+            current = _keep_better(current, gauss_newton(p, pred, current))
+        delta, lam, iters, viol, kkt = current
         lo_p, hi_p = problem.box(p)
         warm = (delta, lam)
         cold = jnp.clip(jnp.zeros_like(delta), lo_p, hi_p)
@@ -249,7 +273,6 @@ def _solve_at_full_precision(opts, actions, p0, obstacles, config, predictor, in
             # The answer's own neighbourhood first; an answer stuck at a poor stationary
             # point of the nonconvex chain (e.g. a chunk aimed at an obstacle's centre,
             # where left and right are equally good) is left from zero instead.
-            delta, lam, iters, viol, kkt = state
             d0 = jnp.where(i == 0, warm[0], cold)
             g0, jac = problem.linearize(p, pred, opts.mode, d0)
             l0 = jnp.where(i == 0, warm[1], problem.cold_multipliers(g0, jac, d0))
@@ -257,9 +280,7 @@ def _solve_at_full_precision(opts, actions, p0, obstacles, config, predictor, in
                 p, pred, polish_opts, d0, l0, tol, feas_tol, _regulariser(jac, reg_rel)
             )
             v2, k2 = _measures(p, pred, opts.mode, d2, l2)
-            better = ((v2 <= feas_tol) & (k2 <= tol)) | ((v2 <= feas_tol) & (viol > feas_tol))
-            pick = lambda new, old: jnp.where(better, new, old)  # noqa: E731
-            return pick(d2, delta), pick(l2, lam), iters + it2, pick(v2, viol), pick(k2, kkt)
+            return _keep_better(state, (d2, l2, it2, v2, k2))
 
         def unconverged(carry):
             i, state = carry
