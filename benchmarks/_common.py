@@ -67,6 +67,10 @@ def commit_info() -> dict:
     }
 
 
+# Taken when a benchmark script imports this module, i.e. when it starts.
+_AT_START = commit_info()
+
+
 def machine_info() -> dict:
     """The machine, the JAX backend and the package versions a result was measured on."""
     import jax
@@ -95,9 +99,11 @@ def machine_info() -> dict:
 
 
 def provenance(note: str = "") -> dict:
-    """Commit, command, machine, versions and date (UTC) of a measurement made now."""
+    """Commit, command, machine, versions and date (UTC) of a measurement made now. The
+    commit is the one checked out when the script started (`_AT_START`): the code a long
+    run measures is what it imported then, whatever is committed while it runs."""
     return {
-        **commit_info(),
+        **_AT_START,
         "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
         "command": shlex.join([Path(sys.executable).name, *sys.argv]),
         "machine": machine_info(),
