@@ -240,7 +240,7 @@ def _solve_at_full_precision(opts, actions, p0, obstacles, config, predictor, in
         delta, lam = current[:2]
         return _SOLVE[_GAUSS_NEWTON.name](p, pred, gn_opts, delta, lam, tol, feas_tol, None)
 
-    def _keep_better(state, attempt):
+    def keep_better(state, attempt):
         """`attempt` where it converged, or is feasible where `state` is not; `state`
         otherwise. Iterations add up."""
         delta, lam, iters, viol, kkt = state
@@ -263,7 +263,7 @@ def _solve_at_full_precision(opts, actions, p0, obstacles, config, predictor, in
         p = problem.Problem(*prob_args)
         pred = rebuild(p.predictor_leaves)
         if banded:
-            current = _keep_better(current, gauss_newton(p, pred, current))
+            current = keep_better(current, gauss_newton(p, pred, current))
         delta, lam, iters, viol, kkt = current
         lo_p, hi_p = problem.box(p)
         warm = (delta, lam)
@@ -280,7 +280,7 @@ def _solve_at_full_precision(opts, actions, p0, obstacles, config, predictor, in
                 p, pred, polish_opts, d0, l0, tol, feas_tol, _regulariser(jac, reg_rel)
             )
             v2, k2 = _measures(p, pred, opts.mode, d2, l2)
-            return _keep_better(state, (d2, l2, it2, v2, k2))
+            return keep_better(state, (d2, l2, it2, v2, k2))
 
         def unconverged(carry):
             i, state = carry
