@@ -335,12 +335,12 @@ def test_eager_calls_compile_once():
 def test_interior_batch_equals_single_calls(x64, monkeypatch):
     # Under vmap the interior point solves the whole batch in one kernel call, lanes
     # trailing, on the CPU padded to an odd multiple of 16 lanes with copies of the first
-    # chunk, and from 128 lanes on, whenever at most half of a batch's lanes still run,
-    # gathers those into a batch of about half the size, rounded up to such a count (600 ->
-    # 624 lanes, then 336 -> 176 -> 112 -> 80 -> 48; jaxsafe.solvers.interior's compaction) and
-    # scatters the answers back. Batches above _TILE_LANES run in tiles, one kernel call
-    # each: here 256, so 3 tiles of 208 lanes (24 of them padding) compacted to 112 -> 80 ->
-    # 48. Each lane's iterates are its own,
+    # chunk, and from 128 lanes on, whenever at most a quarter of a batch's lanes still run,
+    # gathers those into a batch of about a quarter of the size, rounded up to such a count
+    # (600 -> 624 lanes, then 176 -> 48; jaxsafe.solvers.interior's compaction) and scatters
+    # the answers back. Batches above _TILE_LANES run in tiles, one kernel call each: here
+    # 256, so 3 tiles of 208 lanes (24 of them padding) compacted to 80. Each lane's
+    # iterates are its own,
     # so a batch must give every instance the answer of its own single call. The lanes'
     # arithmetic is the same elementwise arithmetic, but XLA may contract or order it
     # differently when vectorised; a lane then stops on the other side of the KKT tolerance

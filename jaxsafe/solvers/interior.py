@@ -485,8 +485,9 @@ def _put_lanes(tree, idx, part):
 # first), which does the same in turn, down to _COMPACT_MIN_LANES; the last batch runs to
 # the end, and each is scattered back into its parent. Every lane's iterates are its own,
 # so the answers are those of the plain loop; each stage compiles another copy of the
-# iteration. Only for batches of at least 4 * _COMPACT_MIN_LANES lanes.
-_COMPACT_KEEP = 0.5
+# iteration, so a quarter rather than a half: as fast, in half the compile time
+# (docs/solvers.md). Only for batches of at least 4 * _COMPACT_MIN_LANES lanes.
+_COMPACT_KEEP = 0.25
 _COMPACT_MIN_LANES = 32
 
 
