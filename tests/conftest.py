@@ -71,12 +71,15 @@ _LONGEST_FIRST = (
     "test_sensitivity.py",
     "tabletop",
     "test_sampler.py",
-    "point_robot",
     "test_reliability.py",
     "sensitivity.ipynb",
     "test_safelibero.py",
+    "point_robot",
     "test_trained_policy.py",
-    "test_pool.py",
+    "guard_pi0.ipynb",
+    "test_adapters.py",
+    "test_geometry.py",
+    "test_layers.py",
 )
 
 
