@@ -245,6 +245,14 @@ def _solve_all(fn, instances, dtype):
     return [{f: v[i] for f, v in res.items()} for i in range(len(instances))]
 
 
+def _slsqp_rate(instances, gamma, d_safe):
+    """SLSQP's instances per second, one by one from zero (one timing)."""
+    t0 = time.perf_counter()
+    for inst in instances:
+        slsqp(inst, gamma, d_safe)
+    return len(instances) / (time.perf_counter() - t0)
+
+
 def _throughput(fn, instances, batch, dtype, min_time=1.0):
     """Instances per second at `batch` (instances tiled to fill it), excluding compilation."""
     import jax
@@ -335,25 +343,18 @@ def main(argv=None):
                 if violation_np(xs, inst, gamma, d_safe) <= 1e-6:
                     cands.append(float(xs @ xs))
             best.append(min(cands) if cands else np.inf)
-        # Further rounds of the reference's timing (from zero, as the first): the machine's
-        # speed drifts by tens of percent over minutes, so one timing of either side is
-        # not a ratio to quote.
+        # The machine's speed drifts by up to 2x over seconds (docs/solvers.md), so one
+        # timing of either side is not a ratio to quote: each round of ours below is paired
+        # with a timing of the reference (from zero, as the first) just before it.
         ref_rates = [len(instances) / ref_time]
-        for _ in range(args.rounds - 1):
-            t0 = time.perf_counter()
-            for inst in instances:
-                slsqp(inst, gamma, d_safe)
-            ref_rates.append(len(instances) / (time.perf_counter() - t0))
-        ref_rate = float(np.median(ref_rates))
+        if setting not in args.throughput_settings:
+            ref_rates += [_slsqp_rate(instances, gamma, d_safe) for _ in range(args.rounds - 1)]
         solved = np.array([r["solved"] for r in ref])
         ref_obj = np.array([r["obj"] for r in ref])
         best = np.array(best)
         entry = dict(
             slsqp=dict(
                 solved=float(solved.mean()),
-                rate_per_s=ref_rate,
-                rate_per_s_rounds=ref_rates,
-                ms_per_solve=1e3 / ref_rate,
                 nit_median=float(np.median(ref_nit)),
             ),
             methods={},
@@ -397,19 +398,23 @@ def main(argv=None):
                     throughput={},
                 )
                 for bs in args.batch_sizes if setting in args.throughput_settings else []:
-                    rates = [
-                        _throughput(fn, instances, bs, dtype, args.min_time)
-                        for _ in range(args.rounds)
-                    ]
-                    rate = float(np.median(rates))
+                    rates, ratios = [], []
+                    for _ in range(args.rounds):
+                        ref_rates.append(_slsqp_rate(instances, gamma, d_safe))
+                        ref_now = ref_rates[-1]
+                        rates.append(_throughput(fn, instances, bs, dtype, args.min_time))
+                        ratios.append(rates[-1] / ref_now)
                     row["throughput"][str(bs)] = dict(
-                        per_s=rate,
+                        per_s=float(np.median(rates)),
                         per_s_rounds=rates,
-                        speedup_vs_slsqp=rate / ref_rate,
-                        # Every round of ours against every round of SLSQP's.
-                        speedup_range=[min(rates) / max(ref_rates), max(rates) / min(ref_rates)],
+                        speedup_vs_slsqp=float(np.median(ratios)),
+                        speedup_rounds=ratios,
+                        speedup_range=[min(ratios), max(ratios)],
                     )
-                    print(f"{setting} {method} {dtype_name} batch {bs}: {rate:,.0f}/s", flush=True)
+                    print(
+                        f"{setting} {method} {dtype_name} batch {bs}: {np.median(rates):,.0f}/s",
+                        flush=True,
+                    )
                 entry["methods"][f"{method}/{dtype_name}"] = row
                 print(
                     setting,
@@ -418,6 +423,10 @@ def main(argv=None):
                     json.dumps({k: v for k, v in row.items() if k != "throughput"}),
                     flush=True,
                 )
+        ref_rate = float(np.median(ref_rates))
+        entry["slsqp"].update(
+            rate_per_s=ref_rate, rate_per_s_rounds=ref_rates, ms_per_solve=1e3 / ref_rate
+        )
         report["settings"][setting] = entry
 
     path = write_results(
@@ -444,8 +453,9 @@ def _markdown(report, batch_sizes):
     rounds = report["args"].get("rounds", 1)
     if rounds > 1:
         lines.append(
-            f"Rates are medians of {rounds} timings (SLSQP's too); the ranges put every "
-            "timing of ours against every timing of SLSQP's.\n"
+            f"Rates are medians of {rounds} timings; SLSQP's is the median of all its timings. "
+            "Each of our timings is paired with an SLSQP timing just before it: the ratio is "
+            "the median of the paired ratios, the range their spread.\n"
         )
     cols = " | ".join(f"batch {b} /s (x SLSQP)" for b in batch_sizes)
     lines.append(
