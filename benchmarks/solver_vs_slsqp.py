@@ -400,9 +400,9 @@ def main(argv=None):
                 for bs in args.batch_sizes if setting in args.throughput_settings else []:
                     rates, ratios = [], []
                     for _ in range(args.rounds):
-                        ref_rates.append(_slsqp_rate(instances, gamma, d_safe))
-                        ref_now = ref_rates[-1]
+                        ref_now = _slsqp_rate(instances, gamma, d_safe)
                         rates.append(_throughput(fn, instances, bs, dtype, args.min_time))
+                        ref_rates.append(ref_now)
                         ratios.append(rates[-1] / ref_now)
                     row["throughput"][str(bs)] = dict(
                         per_s=float(np.median(rates)),
