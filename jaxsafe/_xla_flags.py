@@ -8,7 +8,7 @@ a user can call it first thing in their own program (docs/cpu.md):
     jaxsafe.configure_cpu()   # before any JAX computation
     ...
 
-Two settings:
+Three settings:
   fast math   XLA's CPU defaults make MJX very slow for a hinge-joint arm (MJX kinematics on
               32 worlds ran 643 ms per call with the defaults, 2.9 ms with fast math; joint
               positions after 40 steps differed by at most 6e-8). NaN and inf stay honoured,
@@ -17,19 +17,29 @@ Two settings:
               CPU (every thread idle, the result never ready), a known XLA CPU problem
               reported by other projects; `--xla_cpu_multi_thread_eigen=false` avoids it
               (docs/cpu.md cites the reports).
+  emitters    XLA's newer CPU fusion emitters compile this library's programs a third
+              slower than the classic elemental emitters, and run them no faster
+              (docs/cpu.md has the measurements); `--xla_cpu_use_fusion_emitters=false`
+              keeps the classic ones. Added only where the installed XLA knows the flag,
+              since XLA aborts the process on a flag it does not know.
 The flags are read once, when JAX creates its first backend; later changes do nothing, so
 `configure_cpu` then warns and leaves the environment alone. On a GPU they are inert.
 """
 
 from __future__ import annotations
 
+import functools
+import importlib.util
+import mmap
 import os
+import pathlib
 import sys
 import warnings
 
 __all__ = [
     "CPU_FAST_MATH_FLAGS",
     "EIGEN_SINGLE_THREAD_FLAG",
+    "CLASSIC_EMITTERS_FLAG",
     "configure_cpu",
     "enable_cpu_fast_math",
     "backend_initialised",
@@ -41,6 +51,7 @@ CPU_FAST_MATH_FLAGS = (
     "--xla_cpu_fast_math_honor_infs=true"
 )
 EIGEN_SINGLE_THREAD_FLAG = "--xla_cpu_multi_thread_eigen=false"
+CLASSIC_EMITTERS_FLAG = "--xla_cpu_use_fusion_emitters=false"
 
 
 def backend_initialised() -> bool:
@@ -59,8 +70,31 @@ def _flag_name(flag: str) -> str:
     return flag.split("=", 1)[0]
 
 
-def configure_cpu(*, fast_math: bool = True, multi_thread_eigen: bool = False) -> bool:
-    """Sets XLA's CPU flags for jaxsafe (fast math, Eigen's thread pool) before JAX starts.
+@functools.cache
+def xla_knows(flag: str) -> bool:
+    """Whether the installed jaxlib's XLA defines `flag` (its name is in the library's
+    flag table), found without starting JAX: XLA aborts on an unknown name in
+    `XLA_FLAGS`, so flags that XLA versions add and retire are only set where known."""
+    name = _flag_name(flag).lstrip("-").encode()
+    spec = importlib.util.find_spec("jaxlib")
+    if spec is None or not spec.submodule_search_locations:
+        return False
+    for folder in spec.submodule_search_locations:
+        for path in sorted(pathlib.Path(folder).glob("*.so")):
+            with open(path, "rb") as f:
+                if os.fstat(f.fileno()).st_size == 0:
+                    continue
+                with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
+                    if data.find(b"\0" + name + b"\0") >= 0:
+                        return True
+    return False
+
+
+def configure_cpu(
+    *, fast_math: bool = True, multi_thread_eigen: bool = False, classic_emitters: bool = True
+) -> bool:
+    """Sets XLA's CPU flags for jaxsafe (fast math, Eigen's thread pool, the emitters) before
+    JAX starts.
 
     Call it before any JAX computation. Flags the user already put in `XLA_FLAGS` win: only
     flags whose names are absent are appended. Never touches the CPU affinity.
@@ -71,6 +105,9 @@ def configure_cpu(*, fast_math: bool = True, multi_thread_eigen: bool = False) -
       multi_thread_eigen: False adds `--xla_cpu_multi_thread_eigen=false`, which avoids the
         hang of vmapped programs in XLA's multithreaded Eigen pool (docs/cpu.md); True
         keeps XLA's default threading.
+      classic_emitters: True adds `--xla_cpu_use_fusion_emitters=false` where the installed
+        XLA knows the flag (about a third less compile time, the same run time; docs/cpu.md);
+        False keeps XLA's default emitters.
     Returns:
       True if `XLA_FLAGS` was changed now. Once JAX has started a backend the flags can no
       longer take effect: then it warns (RuntimeWarning), changes nothing, returns False.
@@ -80,6 +117,8 @@ def configure_cpu(*, fast_math: bool = True, multi_thread_eigen: bool = False) -
         wanted += CPU_FAST_MATH_FLAGS.split()
     if not multi_thread_eigen:
         wanted.append(EIGEN_SINGLE_THREAD_FLAG)
+    if classic_emitters and xla_knows(CLASSIC_EMITTERS_FLAG):
+        wanted.append(CLASSIC_EMITTERS_FLAG)
     current = os.environ.get("XLA_FLAGS", "")
     present = {_flag_name(f) for f in current.split()}
     missing = [f for f in wanted if _flag_name(f) not in present]

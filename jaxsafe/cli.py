@@ -133,10 +133,7 @@ def _serial_cpu() -> str:
 
     if _xla_flags.backend_initialised() or not hasattr(os, "sched_setaffinity"):
         return "left XLA's threading as it was (JAX already started)"
-    if "XLA_FLAGS" not in os.environ:
-        os.environ["XLA_FLAGS"] = (
-            _xla_flags.CPU_FAST_MATH_FLAGS + " --xla_cpu_multi_thread_eigen=false"
-        )
+    _xla_flags.configure_cpu()
     core = min(os.sched_getaffinity(0))
     os.sched_setaffinity(0, {core})
     return f"XLA on CPU core {core} only (--all-cores to use every core)"

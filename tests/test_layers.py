@@ -28,6 +28,8 @@ import textwrap
 
 import pytest
 
+from jaxsafe import _xla_flags
+
 PACKAGE = pathlib.Path(__file__).resolve().parent.parent / "jaxsafe"
 LAYER_NAMES = ("core", "policies", "scenes", "experiments", "cli")
 
@@ -287,5 +289,16 @@ def test_configure_cpu_sets_flags_before_jax_starts_and_warns_after():
     assert "--xla_cpu_enable_fast_math=true" not in flags
     assert "--xla_cpu_multi_thread_eigen=false" in flags
     assert "--xla_cpu_fast_math_honor_nans=true" in flags
+    # The classic emitters where this XLA knows the flag (it aborts on unknown ones).
+    known = _xla_flags.xla_knows(_xla_flags.CLASSIC_EMITTERS_FLAG)
+    assert (_xla_flags.CLASSIC_EMITTERS_FLAG in flags) == known
     assert got["late"] is False and got["late_flags"] is None
     assert len(got["warned"]) == 1 and "already started" in got["warned"][0]
+
+
+def test_xla_knows_the_flags_of_the_installed_xla():
+    # Flags jaxsafe sets are in the installed XLA's flag table; a made-up one is not (so
+    # configure_cpu would leave it out instead of making XLA abort at start-up).
+    assert _xla_flags.xla_knows(_xla_flags.EIGEN_SINGLE_THREAD_FLAG)
+    assert _xla_flags.xla_knows("--xla_cpu_enable_fast_math=true")
+    assert not _xla_flags.xla_knows("--xla_cpu_enable_quantum_tunnelling=true")
