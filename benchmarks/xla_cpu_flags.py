@@ -1,15 +1,17 @@
 """XLA's CPU emitters: compile and run time of jaxsafe's programs with each (docs/cpu.md).
 
-`jaxsafe.configure_cpu()` adds `--xla_cpu_use_fusion_emitters=false` (XLA's classic
-elemental emitters instead of its newer fusion emitters). This script is the measurement
-behind that default. Three programs, each built, lowered, compiled and timed in a fresh
+`jaxsafe.configure_cpu(classic_emitters=True)` adds `--xla_cpu_use_fusion_emitters=false`
+(XLA's classic elemental emitters instead of its newer fusion emitters); the test suite
+takes it, the library's default does not. This script is the measurement behind that
+choice. Six programs, each built, lowered, compiled and timed in a fresh
 process per setting (no compilation cache), the two settings alternating round by round
 so that the machine's drift over minutes falls on both alike:
 
   solver    jit(vmap(jaxsafe.correct)), the default method, on solver_vs_slsqp.py's 1,000
             paper instances tiled to batch 1,024 (float32)
   sampler   jit(vmap(jaxsafe.sample, method="trajectory")) of sampler_throughput.py's
-            setting (analytic field, H = 10, d = 7, N = 10), batch 64
+            setting (analytic field, H = 10, d = 7, N = 10), batch 64; sampler_b1 and
+            sampler_b1024 at batch 1 and 1,024, sampler_mlp with its 4 x 512 MLP field
   mjx_grad  jit(value_and_grad) of the CBF residuals of a 3-action chunk through the MJX
             arm rollout with link capsules (spatial_1_level_I), float32
 
@@ -17,7 +19,7 @@ Per program and setting: tracing + lowering, XLA compile, and the fastest and me
 (after one warm-up; at least 10 calls and 2 s). Everything else is configure_cpu's
 defaults (fast math, Eigen's single-threaded pool).
 
-    python benchmarks/xla_cpu_flags.py                    # 3 rounds, ~15 min on 2 cores
+    python benchmarks/xla_cpu_flags.py                    # 3 rounds, ~15 min
     python benchmarks/xla_cpu_flags.py --programs solver --rounds 1
 
 Writes benchmarks/results/xla_cpu_flags_cpu.{json,md}.
@@ -38,10 +40,10 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 from _common import RESULTS, write_results  # noqa: E402
 
-PROGRAMS = ("solver", "sampler", "mjx_grad")
+PROGRAMS = ("solver", "sampler", "sampler_b1", "sampler_b1024", "sampler_mlp", "mjx_grad")
 SETTINGS = {
     "fusion emitters (XLA's default)": "--xla_cpu_use_fusion_emitters=true",
-    "classic emitters (jaxsafe's default)": "--xla_cpu_use_fusion_emitters=false",
+    "classic emitters (the tests')": "--xla_cpu_use_fusion_emitters=false",
 }
 
 
@@ -64,11 +66,12 @@ def _build(program):
         fn = sv._solver("auto", 0.9, 0.01, np.float32)
         b = sv._stack([instances[i % len(instances)] for i in range(1024)], np.float32)
         return fn, (b["actions"], b["p0"], b["centers"], b["radii"])
-    if program == "sampler":
+    if program.startswith("sampler"):
         import sampler_throughput as st
 
         obstacles, config, predictor = st._scene()
-        field = st._fields()["analytic"]
+        field = st._fields()["mlp_4x512" if "mlp" in program else "analytic"]
+        batch = int(program.rpartition("_b")[2]) if "_b" in program else 64
 
         def one(key):
             return jaxsafe.sample(
@@ -85,7 +88,7 @@ def _build(program):
                 action_dim=st.D,
             ).actions
 
-        return jax.jit(jax.vmap(one)), (jax.random.split(jax.random.key(1), 64),)
+        return jax.jit(jax.vmap(one)), (jax.random.split(jax.random.key(1), batch),)
     if program == "mjx_grad":
         import jaxsafe.scenes as scenes
         from jaxsafe.dynamics.mjx import MJXPredictor
@@ -109,7 +112,7 @@ def _build(program):
 def _child(program):
     import jaxsafe
 
-    jaxsafe.configure_cpu()  # the parent's XLA_FLAGS name the emitters: they win
+    jaxsafe.configure_cpu()  # the rest of the defaults; the parent's XLA_FLAGS name the emitters
     import jax
 
     jax.config.update("jax_enable_compilation_cache", False)

@@ -9,19 +9,20 @@ a user can call it first thing in their own program (docs/cpu.md):
     ...
 
 Three settings:
-  fast math   XLA's CPU defaults make MJX very slow for a hinge-joint arm (MJX kinematics on
-              32 worlds ran 643 ms per call with the defaults, 2.9 ms with fast math; joint
-              positions after 40 steps differed by at most 6e-8). NaN and inf stay honoured,
-              so non-finite values are still detected and propagated.
+  fast math   XLA's CPU defaults make MJX very slow for a hinge-joint arm, and fast math
+              changes its results only at rounding level (docs/cpu.md has the figures).
+              NaN and inf stay honoured, so non-finite values are still detected and
+              propagated.
   Eigen pool  vmapped programs can hang inside XLA's multithreaded Eigen thread pool on the
               CPU (every thread idle, the result never ready), a known XLA CPU problem
               reported by other projects; `--xla_cpu_multi_thread_eigen=false` avoids it
               (docs/cpu.md cites the reports).
-  emitters    XLA's newer CPU fusion emitters compile this library's programs a third
-              slower than the classic elemental emitters, and run them no faster
-              (docs/cpu.md has the measurements); `--xla_cpu_use_fusion_emitters=false`
-              keeps the classic ones. Added only where the installed XLA knows the flag,
-              since XLA aborts the process on a flag it does not know.
+  emitters    opt-in: `--xla_cpu_use_fusion_emitters=false` (XLA's classic elemental
+              emitters instead of its newer fusion emitters) compiles this library's
+              programs faster but runs the batched sampler slower (docs/cpu.md has the
+              measurements): worth it where compiling dominates (a test suite, one-off
+              runs). Added only where the installed XLA
+              knows the flag, since XLA aborts the process on a flag it does not know.
 The flags are read once, when JAX creates its first backend; later changes do nothing, so
 `configure_cpu` then warns and leaves the environment alone. On a GPU they are inert.
 """
@@ -91,7 +92,7 @@ def xla_knows(flag: str) -> bool:
 
 
 def configure_cpu(
-    *, fast_math: bool = True, multi_thread_eigen: bool = False, classic_emitters: bool = True
+    *, fast_math: bool = True, multi_thread_eigen: bool = False, classic_emitters: bool = False
 ) -> bool:
     """Sets XLA's CPU flags for jaxsafe (fast math, Eigen's thread pool, the emitters) before
     JAX starts.
@@ -106,8 +107,8 @@ def configure_cpu(
         hang of vmapped programs in XLA's multithreaded Eigen pool (docs/cpu.md); True
         keeps XLA's default threading.
       classic_emitters: True adds `--xla_cpu_use_fusion_emitters=false` where the installed
-        XLA knows the flag (about a third less compile time, the same run time; docs/cpu.md);
-        False keeps XLA's default emitters.
+        XLA knows the flag: faster compiles, a slower batched sampler (docs/cpu.md); for
+        compile-bound work such as a test suite. False (default) keeps XLA's emitters.
     Returns:
       True if `XLA_FLAGS` was changed now. Once JAX has started a backend the flags can no
       longer take effect: then it warns (RuntimeWarning), changes nothing, returns False.

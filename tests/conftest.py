@@ -4,8 +4,10 @@ flags, and one compilation cache for the run.
 - XLA's CPU flags (`jaxsafe.configure_cpu`: fast math with NaN/inf honoured, so MJX tests
   run at a usable speed, and Eigen's single-threaded pool, which avoids the hang of
   vmapped programs in docs/cpu.md) must be set before JAX starts a backend, hence here,
-  before any test runs. Importing jaxsafe itself sets nothing (tests/test_layers.py
-  checks it).
+  before any test runs. The suite also takes XLA's classic CPU emitters
+  (`classic_emitters=True`): they compile jaxsafe's programs faster (docs/cpu.md), and
+  this suite's time is mostly compilation. Importing jaxsafe itself sets
+  nothing (tests/test_layers.py checks it).
 - JAX's persistent compilation cache in a directory made for this run (removed at its
   end): the xdist workers, the notebooks' kernels and the tests' subprocesses inherit it
   through `JAX_COMPILATION_CACHE_DIR`, so a program that several of them compile (the
@@ -24,7 +26,7 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
 
 import jaxsafe  # noqa: E402
 
-jaxsafe.configure_cpu()
+jaxsafe.configure_cpu(classic_emitters=True)
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

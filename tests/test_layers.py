@@ -262,6 +262,8 @@ _CONFIGURE = textwrap.dedent(
     first = jaxsafe.configure_cpu()
     flags = os.environ.get("XLA_FLAGS")
     again = jaxsafe.configure_cpu()  # everything already there: no change, no warning
+    classic = jaxsafe.configure_cpu(classic_emitters=True)  # opt-in: added where known
+    classic_flags = os.environ.get("XLA_FLAGS")
     os.environ.pop("XLA_FLAGS")
     import jax.numpy as jnp
     jnp.zeros(1).block_until_ready()  # JAX has started: too late now
@@ -269,6 +271,7 @@ _CONFIGURE = textwrap.dedent(
         warnings.simplefilter("always")
         late = jaxsafe.configure_cpu()
     print(json.dumps({"first": first, "flags": flags, "again": again, "late": late,
+                      "classic": classic, "classic_flags": classic_flags,
                       "late_flags": os.environ.get("XLA_FLAGS"),
                       "warned": [str(w.message) for w in caught]}))
     """
@@ -289,9 +292,12 @@ def test_configure_cpu_sets_flags_before_jax_starts_and_warns_after():
     assert "--xla_cpu_enable_fast_math=true" not in flags
     assert "--xla_cpu_multi_thread_eigen=false" in flags
     assert "--xla_cpu_fast_math_honor_nans=true" in flags
-    # The classic emitters where this XLA knows the flag (it aborts on unknown ones).
+    # The classic emitters only when asked, and only where this XLA knows the flag (it
+    # aborts on unknown ones); asking adds nothing else.
     known = _xla_flags.xla_knows(_xla_flags.CLASSIC_EMITTERS_FLAG)
-    assert (_xla_flags.CLASSIC_EMITTERS_FLAG in flags) == known
+    assert _xla_flags.CLASSIC_EMITTERS_FLAG not in flags
+    assert got["classic"] is known
+    assert got["classic_flags"].split() == flags + [_xla_flags.CLASSIC_EMITTERS_FLAG] * known
     assert got["late"] is False and got["late_flags"] is None
     assert len(got["warned"]) == 1 and "already started" in got["warned"][0]
 
