@@ -264,8 +264,7 @@ def test_episodes_become_chunks_padded_with_the_finished_action():
 @pytest.mark.skipif(not hasattr(__import__("os"), "sched_setaffinity"), reason="Linux only")
 def test_train_cli_runs_xla_serially_unless_told():
     # `jaxsafe train --one-core` (opt-in: the default pins nothing) runs XLA's CPU work on
-    # one core with Eigen's threading off before JAX starts (docs/cpu.md); a user's
-    # XLA_FLAGS stay.
+    # one core with Eigen's threading off before JAX starts (docs/cpu.md).
     import os
     import subprocess
     import sys
@@ -279,9 +278,14 @@ def test_train_cli_runs_xla_serially_unless_told():
     lines = out.stdout.strip().splitlines()
     assert "only" in lines[0] and lines[1] == "1", out
     assert "--xla_cpu_multi_thread_eigen=false" in lines[2] and "fast_math=true" in lines[2]
+    # The user's own choice of a flag wins; the flags they did not name are added, as by
+    # `jaxsafe.configure_cpu` for every command.
     env["XLA_FLAGS"] = "--xla_cpu_enable_fast_math=false"
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
-    assert out.stdout.strip().splitlines()[2] == "--xla_cpu_enable_fast_math=false", out
+    flags = out.stdout.strip().splitlines()[2].split()
+    assert flags[0] == "--xla_cpu_enable_fast_math=false", out
+    assert "--xla_cpu_enable_fast_math=true" not in flags
+    assert "--xla_cpu_multi_thread_eigen=false" in flags
 
 
 def test_clean_windows_drop_rows_whose_label_window_was_perturbed():
