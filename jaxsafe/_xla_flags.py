@@ -21,8 +21,8 @@ Three settings:
               emitters instead of its newer fusion emitters) compiles this library's
               programs faster but runs the batched sampler slower (docs/cpu.md has the
               measurements): worth it where compiling dominates (a test suite, one-off
-              runs). Added only where the installed XLA
-              knows the flag, since XLA aborts the process on a flag it does not know.
+              runs). Added only where the installed XLA knows the flag, since XLA aborts
+              the process on a flag it does not know.
 The flags are read once, when JAX creates its first backend; later changes do nothing, so
 `configure_cpu` then warns and leaves the environment alone. On a GPU they are inert.
 """
@@ -42,6 +42,7 @@ __all__ = [
     "EIGEN_SINGLE_THREAD_FLAG",
     "CLASSIC_EMITTERS_FLAG",
     "configure_cpu",
+    "xla_knows",
     "enable_cpu_fast_math",
     "backend_initialised",
 ]
