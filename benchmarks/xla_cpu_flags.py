@@ -115,7 +115,7 @@ def _child(program):
     jaxsafe.configure_cpu()  # the rest of the defaults; the parent's XLA_FLAGS name the emitters
     import jax
 
-    jax.config.update("jax_enable_compilation_cache", False)
+    jax.config.update("jax_enable_compilation_cache", False)  # every compile is measured
     fn, args = _build(program)
     t = time.perf_counter()
     lowered = fn.lower(*args)
@@ -146,7 +146,6 @@ def _child(program):
 
 def _run(program, flag, timeout):
     env = dict(os.environ, XLA_FLAGS=flag, JAX_PLATFORMS="cpu")
-    env.pop("JAX_COMPILATION_CACHE_DIR", None)
     proc = subprocess.run(
         [sys.executable, __file__, "--child", program],
         env=env,

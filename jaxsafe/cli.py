@@ -125,7 +125,7 @@ def _serial_cpu() -> str:
     On the 2-core CPU this was developed on (jax 0.10.2), vmapped MJX programs of 32 or
     more worlds hung at random inside XLA's CPU runtime with its default threading (every
     thread idle, the result never ready; docs/cpu.md); pinned to one core they always ran.
-    Leaves a user's own XLA_FLAGS alone. Returns what it did.
+    Sets the flags through `configure_cpu` (a user's own flags win). Returns what it did.
     """
     import os
 
@@ -218,8 +218,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     # The earlier opt-out of the pinning, now the default: accepted and ignored.
     train.add_argument("--all-cores", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    if args.command != "train" or not args.one_core:
-        _configure_cpu()
+    _configure_cpu()
     if args.command == "demo":
         if args.episodes < 1:
             parser.error("--episodes must be >= 1")

@@ -6,8 +6,8 @@ flags, and one compilation cache for the run.
   vmapped programs in docs/cpu.md) must be set before JAX starts a backend, hence here,
   before any test runs. The suite also takes XLA's classic CPU emitters
   (`classic_emitters=True`): they compile jaxsafe's programs faster (docs/cpu.md), and
-  this suite's time is mostly compilation. Importing jaxsafe itself sets
-  nothing (tests/test_layers.py checks it).
+  this suite's time is mostly compilation. Importing jaxsafe itself sets nothing
+  (tests/test_layers.py checks it).
 - JAX's persistent compilation cache in a directory made for this run (removed at its
   end): the xdist workers, the notebooks' kernels and the tests' subprocesses inherit it
   through `JAX_COMPILATION_CACHE_DIR`, so a program that several of them compile (the
