@@ -308,3 +308,29 @@ def test_xla_knows_the_flags_of_the_installed_xla():
     assert _xla_flags.xla_knows(_xla_flags.EIGEN_SINGLE_THREAD_FLAG)
     assert _xla_flags.xla_knows("--xla_cpu_enable_fast_math=true")
     assert not _xla_flags.xla_knows("--xla_cpu_enable_quantum_tunnelling=true")
+
+
+def _markdown_links(path: pathlib.Path) -> list[str]:
+    """Relative link targets of a markdown file (no URLs, no in-page anchors)."""
+    import re
+
+    targets = re.findall(r"\]\(([^)\s]+)\)", path.read_text())
+    return [t.split("#")[0] for t in targets if "://" not in t and not t.startswith("#")]
+
+
+def test_readme_is_short_and_its_links_resolve():
+    # The README is the user's page (about 250 lines at most); long-form material lives in
+    # docs/ and benchmarks/, and every relative link it makes must reach a file.
+    root = PACKAGE.parent
+    readme = root / "README.md"
+    assert len(readme.read_text().splitlines()) <= 250
+    benchmarks = root / "benchmarks"
+    pages = [readme, benchmarks / "README.md", benchmarks / "results" / "README.md"]
+    pages += sorted((root / "docs").glob("*.md"))
+    missing = [
+        f"{page.relative_to(root)} -> {target}"
+        for page in pages
+        for target in _markdown_links(page)
+        if not (page.parent / target).exists()
+    ]
+    assert not missing, missing
