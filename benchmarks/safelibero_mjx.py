@@ -62,7 +62,11 @@ def merge(paths, tag, write, out_dir) -> None:
         data = json.loads(Path(path).read_text())
         protocol = protocol or data.get("protocol")
         timings.update(data.get("timings", {}))
-        sources.append({"file": str(path), **recorded_provenance(data)})
+        source = {"file": str(path), **recorded_provenance(data)}
+        if data.get("merged_from"):
+            # A file that is itself a merge keeps its runs' provenance (each run's commit).
+            source["merged_from"] = data["merged_from"]
+        sources.append(source)
         for row in data.get("rows", []):
             cells[safelibero.row_key(row)] = row
     if not cells:

@@ -269,5 +269,11 @@ def test_merge_takes_the_union_of_cells_and_the_last_file_for_shared_ones(tmp_pa
     assert sorted(map(sl.row_key, merged)) == sorted(map(sl.row_key, rows))  # every cell once
     assert [r for r in merged if sl.row_key(r) == sl.row_key(changed)] == [changed]
     assert [s["file"] for s in written["payload"]["merged_from"]] == list(map(str, paths))
+    # Merging a merged file again keeps the provenance of the runs it was made from.
+    nested = dict(source, merged_from=[{"file": "run_a.json", "commit": "abc"}])
+    paths.append(tmp_path / "merged_before.json")
+    paths[-1].write_text(json.dumps(nested))
+    script.merge(paths, "merged", write, tmp_path)
+    assert written["payload"]["merged_from"][-1]["merged_from"] == nested["merged_from"]
     assert "| method |" in written["table"]
     assert (tmp_path / "safelibero_mjx_merged.png").stat().st_size > 0
