@@ -176,6 +176,8 @@ VARIANTS = {
     "sqp-euclid": ("sqp", {"curvature": False}),
     "auglag": ("auglag", {}),
     "interior": ("interior", {}),
+    # The interior point at a smaller budget: what the default's 30 iterations buy.
+    "interior-budget20": ("interior", {"max_iters": 20}),
 }
 
 

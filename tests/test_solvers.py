@@ -730,8 +730,8 @@ def test_interior_keeps_stepping_where_the_newton_matrix_nears_float32_limits():
 
 def test_fallbacks_finish_the_lanes_the_interior_point_leaves_near_the_optimum():
     # Found on the solver benchmark's 1,000 paper instances (seed 0, float32): these four
-    # are the ones the interior point leaves unconverged at its budget of 20 iterations in
-    # the benchmark's batch (single calls differ in the last bits; on 139 the Newton steps
+    # are the ones the interior point leaves unconverged after 20 iterations in the
+    # benchmark's batch (single calls differ in the last bits; on 139 the Newton steps
     # with the Lagrangian's curvature cycle without converging, even with 200). The
     # default's fallbacks (Gauss-Newton interior steps from that answer, then SQP) must
     # converge every one, near the optimum: within 1 % of SLSQP's objective in float64 from

@@ -87,26 +87,27 @@ class Interior:
     `jaxsafe.dynamics.AffinePredictor`s only.
 
     Attributes:
-      max_iters: Newton iterations; None: 20, or 30 with action bounds (their 6H rows
-        start far inside; a binding bound took 23 iterations on the hard-setting case).
+      max_iters: Newton iterations. Most chunks stop after 5-8; under vmap
+        the lane compaction gathers the slow ones, so a larger budget costs only their
+        iterations, and each chunk it finishes is one the fallbacks need not take, at
+        many times the cost (docs/solvers.md). With action bounds (6H more rows, started
+        far inside) a binding bound took 23 iterations on the hard-setting case.
       curvature: keep the Lagrangian curvature in the Newton matrix where it stays
         positive definite (True), or take Gauss-Newton steps throughout (False).
     """
 
     name: ClassVar[str] = "interior"
     banded: ClassVar[bool] = True
-    max_iters: int | None = None
+    max_iters: int = 30
     curvature: bool = True
 
     def resolved(self, has_bound: bool) -> Interior:
-        """These options with the defaults that depend on the problem filled in."""
-        if self.max_iters is not None:
-            return self
-        return dataclasses.replace(self, max_iters=30 if has_bound else 20)
+        """These options, complete (no default depends on the problem)."""
+        del has_bound
+        return self
 
     def validate(self) -> None:
-        if self.max_iters is not None:
-            problem.check_positive_int("Interior.max_iters", self.max_iters)
+        problem.check_positive_int("Interior.max_iters", self.max_iters)
 
 
 class _State(NamedTuple):
