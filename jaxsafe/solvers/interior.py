@@ -87,11 +87,10 @@ class Interior:
     `jaxsafe.dynamics.AffinePredictor`s only.
 
     Attributes:
-      max_iters: Newton iterations. Most chunks stop after 5-8; under vmap
-        the lane compaction gathers the slow ones, so a larger budget costs only their
-        iterations, and each chunk it finishes is one the fallbacks need not take, at
-        many times the cost (docs/solvers.md). With action bounds (6H more rows, started
-        far inside) a binding bound took 23 iterations on the hard-setting case.
+      max_iters: Newton iterations. Most chunks stop well before the budget; under vmap
+        the lane compaction gathers the ones still running, so a larger budget costs only
+        their iterations, and each chunk it finishes is one the fallbacks need not take
+        one at a time, at many times the cost (docs/solvers.md).
       curvature: keep the Lagrangian curvature in the Newton matrix where it stays
         positive definite (True), or take Gauss-Newton steps throughout (False).
     """
