@@ -131,12 +131,14 @@ def _serial_cpu() -> str:
 
     from jaxsafe import _xla_flags
 
-    if _xla_flags.backend_initialised() or not hasattr(os, "sched_setaffinity"):
+    if _xla_flags.backend_initialised():
         return "left XLA's threading as it was (JAX already started)"
+    if not hasattr(os, "sched_setaffinity"):
+        return "left XLA's threading as it was (no CPU affinity on this platform)"
     _xla_flags.configure_cpu()
     core = min(os.sched_getaffinity(0))
     os.sched_setaffinity(0, {core})
-    return f"XLA on CPU core {core} only (--all-cores to use every core)"
+    return f"XLA on CPU core {core} only (without --one-core it uses every core)"
 
 
 def _configure_cpu() -> None:

@@ -22,6 +22,7 @@ import importlib
 import json
 import os
 import pathlib
+import re
 import subprocess
 import sys
 import textwrap
@@ -312,8 +313,6 @@ def test_xla_knows_the_flags_of_the_installed_xla():
 
 def _markdown_links(path: pathlib.Path) -> list[str]:
     """Relative link targets of a markdown file (no URLs, no in-page anchors)."""
-    import re
-
     targets = re.findall(r"\]\(([^)\s]+)\)", path.read_text())
     return [t.split("#")[0] for t in targets if "://" not in t and not t.startswith("#")]
 
