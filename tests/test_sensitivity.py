@@ -68,11 +68,11 @@ def _check(value_and_grad, params, names=("gamma", "d_safe", "radius")):
     return values, grads
 
 
-def _value_and_jacrev(fn):
+def _value_and_jacobian(fn, jacobian=jax.jacrev):
     """One compiled function returning the measures and their jacobian (FD uses its values)."""
 
     def both(p):
-        return fn(p), jax.jacrev(fn)(p)
+        return fn(p), jacobian(fn)(p)
 
     return jax.jit(both)
 
@@ -86,27 +86,30 @@ _SAMPLER_CONFIGS = [
 
 
 def test_sampler_gradients_match_finite_differences_in_both_modes(x64):
-    grads = {}
-    for diff in ("implicit", "unrolled"):
+    """Implicit derivatives against central differences; unrolled ones against the implicit
+    ones (both are exact for the converged solve, so they differ by its residual only):
+    with the first check, that checks the unrolled ones against the differences too."""
 
-        def measures(p, k, diff=diff):
-            return se.sampler_measures(p, k, diff=diff, guide_iters=None, solver_options=FD_SOLVER)
+    def measures(p, k, diff):
+        return se.sampler_measures(p, k, diff=diff, guide_iters=None, solver_options=FD_SOLVER)
 
-        both = jax.jit(lambda p, k, f=measures: (f(p, k), jax.jacrev(f)(p, k)))  # one compile
-        for gamma, d_safe, radius, seed in _SAMPLER_CONFIGS:
-            key = jax.random.key(seed)
-            values, g = _check(
-                lambda p, key=key, both=both: both(p, key), se.make_params(gamma, d_safe, radius)
-            )
-            grads[diff, seed] = g
-            # The configuration exercises the solver: it corrected, and d_safe matters.
-            assert float(values["correction_sq"]) > 1e-3
-            assert abs(float(g["predicted_clearance"].d_safe)) > 0.1
-    # Both modes are exact for the converged solve: they differ by its residual only.
-    for *_, seed in _SAMPLER_CONFIGS:
-        for measure, g in grads["implicit", seed].items():
-            for a, b in zip(g, grads["unrolled", seed][measure], strict=True):
-                assert float(a) == pytest.approx(float(b), rel=1e-4, abs=1e-8)
+    # One compile per mode.
+    implicit, unrolled = (
+        jax.jit(lambda p, k, d=d: (measures(p, k, d), jax.jacrev(measures)(p, k, d)))
+        for d in ("implicit", "unrolled")
+    )
+    for gamma, d_safe, radius, seed in _SAMPLER_CONFIGS:
+        key = jax.random.key(seed)
+        params = se.make_params(gamma, d_safe, radius)
+        values, g = _check(lambda p, key=key: implicit(p, key), params)
+        # The configuration exercises the solver: it corrected, and d_safe matters.
+        assert float(values["correction_sq"]) > 1e-3
+        assert abs(float(g["predicted_clearance"].d_safe)) > 0.1
+        values_u, g_u = unrolled(params, key)
+        for measure, grad in g.items():
+            assert float(values_u[measure]) == pytest.approx(float(values[measure]), rel=1e-9)
+            for a, b in zip(grad, g_u[measure], strict=True):
+                assert float(b) == pytest.approx(float(a), rel=1e-4, abs=1e-8)
 
 
 # Episodes switch active sets often: of 9 candidates ((0.6, 0.015), (0.5, 0.01),
@@ -144,9 +147,11 @@ def test_mjx_rollout_gradients_match_finite_differences(x64):
 
     setup = se.tabletop_setup(scenes.make("spatial_1_level_I"), dtype=jnp.float64)
     # One compiled function: a replan guarded by the single integrator, executed on the MJX
-    # arm (the gradient runs through the MJX rollout of the executed actions); unrolled, so
-    # the derivative is that of the solver's fixed-iteration map.
-    fn = _value_and_jacrev(
+    # arm (the derivative runs through the MJX rollout of the executed actions); unrolled, so
+    # the derivative is that of the solver's fixed-iteration map. Forward mode: three
+    # parameters, and it compiles in half the time of reverse mode through the rollout
+    # (whose reverse-mode rules tests/test_mjx_predictor.py checks against differences).
+    fn = _value_and_jacobian(
         lambda p: {
             k: v
             for k, v in se.tabletop_measures(
@@ -161,7 +166,8 @@ def test_mjx_rollout_gradients_match_finite_differences(x64):
                 guard="single_integrator",
             ).items()
             if k in ("executed_clearance", "final_distance", "predicted_clearance")
-        }
+        },
+        jacobian=jax.jacfwd,
     )
     values, grads = _check(fn, se.make_params(0.5, 0.01, float(setup.radius)))
     # Close to the obstacle and corrected: the margin moves the executed path.
