@@ -498,7 +498,9 @@ def _solve_one(actions, p0, centers, radii, semi_axes, d_safe, gamma, dt, scale,
 
 
 @functools.cache
+@functools.cache
 def _solver(options_key=()):
+    """One compiled batch solver per options (hypothesis's examples share it)."""
     one = functools.partial(_solve_one, options=dict(options_key))
     return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, 0) + (None,) * 5))
 
