@@ -7,7 +7,10 @@ weights standing in for a policy network's cost) and batch sizes 1, 64, 1024, 81
 times `jax.jit(jax.vmap(jaxsafe.sample))` on the paper's setting (H = 10, d = 7, N = 10
 Euler steps, the single integrator, two sphere obstacles ahead of the chunk) after
 compilation: the median of repeated calls, each ended by `block_until_ready`. Batch 1 is
-the single-chunk latency. It also reports guided / unguided time ratios.
+the single-chunk latency, taken over 16 draws in turn (a draw the field aims clear of the
+obstacles needs no correction and costs only the safety checks, so one draw's time says
+little); every row records the share of its draws that were corrected. It also reports
+guided / unguided time ratios.
 
     python benchmarks/sampler_throughput.py                     # this machine
     python benchmarks/sampler_throughput.py --batch-sizes 1 64 1024 8192 --tag gpu
@@ -69,15 +72,23 @@ def _fields():
     return {"analytic": analytic, "mlp_4x512": mlp}
 
 
-def _time(fn, args, min_repeats=3, min_seconds=1.0):
-    jax.block_until_ready(fn(*args))  # warm-up after compilation
+# Batch 1 cycles over this many draws (keys), one per call.
+SINGLE_DRAWS = 16
+
+
+def _time(fn, arg_sets, min_repeats=3, min_seconds=1.0, max_repeats=50):
+    """Median seconds per call of `fn`, calling it on each of `arg_sets` in turn (at least
+    once each), and the number of calls."""
+    jax.block_until_ready(fn(*arg_sets[0]))  # warm-up after compilation
     times = []
     start = time.perf_counter()
+    min_repeats = max(min_repeats, len(arg_sets))
     while len(times) < min_repeats or time.perf_counter() - start < min_seconds:
+        args = arg_sets[len(times) % len(arg_sets)]
         t = time.perf_counter()
         jax.block_until_ready(fn(*args))
         times.append(time.perf_counter() - t)
-        if len(times) >= 50:
+        if len(times) >= max(max_repeats, len(arg_sets)):
             break
     return statistics.median(times), len(times)
 
@@ -124,14 +135,17 @@ def main(argv=None) -> None:
                 horizon=H,
                 action_dim=D,
                 **budget,
-            ).actions
+            )
 
-        fn = jax.jit(jax.vmap(one))
-        keys = jax.random.split(jax.random.key(1), batch)
+        fn = jax.jit(jax.vmap(lambda key, one=one: one(key).actions))
+        draws = SINGLE_DRAWS if batch == 1 else 1
+        keys = jax.random.split(jax.random.key(1), draws * batch).reshape(draws, batch)
         t = time.perf_counter()
-        fn.lower(keys).compile()
+        fn.lower(keys[0]).compile()
         compile_s = time.perf_counter() - t
-        seconds, repeats = _time(fn, (keys,))
+        seconds, repeats = _time(fn, [(k,) for k in keys])
+        norms = jax.jit(jax.vmap(lambda key, one=one: one(key).correction_norm))(keys.reshape(-1))
+        corrected = float(np.mean(np.any(np.asarray(norms) > 0, axis=-1)))
         rows.append(
             {
                 "field": field_name,
@@ -142,6 +156,8 @@ def main(argv=None) -> None:
                 "latency_ms_per_chunk": 1e3 * seconds / batch,
                 "compile_seconds": compile_s,
                 "repeats": repeats,
+                "draws_timed": draws * batch,
+                "corrected_share": corrected,
             }
         )
 
@@ -162,14 +178,17 @@ def main(argv=None) -> None:
             for b in args.batch_sizes:
                 r = next(x for x in rows if (x["field"], x["method"], x["batch"]) == (f, m, b))
                 ratio = f" ({r['ratio_to_unguided']:.1f}x)" if r["ratio_to_unguided"] else ""
+                share = f", {100 * r['corrected_share']:.0f} % corrected" if m != "none" else ""
                 cells.append(
-                    f"{r['chunks_per_second']:,.0f}/s, {r['latency_ms_per_chunk']:.3g} ms{ratio}"
+                    f"{r['chunks_per_second']:,.0f}/s, {r['latency_ms_per_chunk']:.3g} ms"
+                    f"{ratio}{share}"
                 )
             lines.append(f"| {f} | {m} | {' | '.join(cells)} |")
     table = (
-        f"Chunks per second, per-chunk latency and (in brackets) time relative to unguided, "
-        f"on {backend}, corrections by the {args.solver or 'default'} solver:\n\n"
-        + "\n".join(lines)
+        f"Chunks per second, per-chunk latency, (in brackets) time relative to unguided and "
+        f"the share of draws whose chunk was corrected at some Euler step, on {backend}, "
+        f"corrections by the {args.solver or 'default'} solver; batch 1 over "
+        f"{SINGLE_DRAWS} draws in turn:\n\n" + "\n".join(lines)
     )
     write_results(
         f"sampler_throughput_{tag}",
