@@ -498,7 +498,6 @@ def _solve_one(actions, p0, centers, radii, semi_axes, d_safe, gamma, dt, scale,
 
 
 @functools.cache
-@functools.cache
 def _solver(options_key=()):
     """One compiled batch solver per options (hypothesis's examples share it)."""
     one = functools.partial(_solve_one, options=dict(options_key))
