@@ -76,6 +76,12 @@ def _fields():
 SINGLE_DRAWS = 16
 
 
+def _timed_outputs(sample):
+    """What the timed program returns: the chunk and its per-step correction norms (N,),
+    from which the share of corrected draws is read without a second program."""
+    return sample.actions, sample.correction_norm
+
+
 def _time(fn, arg_sets, min_repeats=3, min_seconds=1.0, max_repeats=50):
     """Median seconds per call of `fn`, calling it on each of `arg_sets` in turn (at least
     once each), and the number of calls."""
@@ -137,15 +143,16 @@ def main(argv=None) -> None:
                 **budget,
             )
 
-        fn = jax.jit(jax.vmap(lambda key, one=one: one(key).actions))
+        fn = jax.jit(jax.vmap(lambda key, one=one: _timed_outputs(one(key))))
         draws = SINGLE_DRAWS if batch == 1 else 1
         keys = jax.random.split(jax.random.key(1), draws * batch).reshape(draws, batch)
         t = time.perf_counter()
         fn.lower(keys[0]).compile()
         compile_s = time.perf_counter() - t
         seconds, repeats = _time(fn, [(k,) for k in keys])
-        norms = jax.jit(jax.vmap(lambda key, one=one: one(key).correction_norm))(keys.reshape(-1))
-        corrected = float(np.mean(np.any(np.asarray(norms) > 0, axis=-1)))
+        # The timed program's own outputs: (draws, batch, N) correction norms.
+        norms = np.stack([np.asarray(fn(k)[1]) for k in keys])
+        corrected = float(np.mean(np.any(norms > 0, axis=-1)))
         rows.append(
             {
                 "field": field_name,
