@@ -3,7 +3,7 @@
 `jaxsafe.configure_cpu(classic_emitters=True)` adds `--xla_cpu_use_fusion_emitters=false`
 (XLA's classic elemental emitters instead of its newer fusion emitters); the test suite
 takes it, the library's default does not. This script is the measurement behind that
-choice. Six programs, each built, lowered, compiled and timed in a fresh
+choice. Nine programs, each built, lowered, compiled and timed in a fresh
 process per setting (no compilation cache), the two settings alternating round by round
 so that the machine's drift over minutes falls on both alike:
 
@@ -14,6 +14,12 @@ so that the machine's drift over minutes falls on both alike:
             sampler_b1024 at batch 1 and 1,024, sampler_mlp with its 4 x 512 MLP field
   mjx_grad  jit(value_and_grad) of the CBF residuals of a 3-action chunk through the MJX
             arm rollout with link capsules (spatial_1_level_I), float32
+  mjx_jacobian  jit(jacfwd) of that rollout over a 10-action chunk's 30 translation
+            entries: the linearisation the dense solvers make of an arm predictor
+  arm_correct   jit(jaxsafe.correct) of a 10-action chunk with that predictor (the
+            augmented Lagrangian, `"auto"`'s method for it; without the fallbacks)
+  scene_step    jit(vmap(Tabletop.step)) of 64 worlds of long_2_level_II (5 physics
+            steps and the arm's IK per control step)
 
 Per program and setting: tracing + lowering, XLA compile, and the fastest and median call
 (after one warm-up; at least 10 calls and 2 s). Everything else is configure_cpu's
@@ -40,7 +46,17 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 from _common import RESULTS, write_results  # noqa: E402
 
-PROGRAMS = ("solver", "sampler", "sampler_b1", "sampler_b1024", "sampler_mlp", "mjx_grad")
+PROGRAMS = (
+    "solver",
+    "sampler",
+    "sampler_b1",
+    "sampler_b1024",
+    "sampler_mlp",
+    "mjx_grad",
+    "mjx_jacobian",
+    "arm_correct",
+    "scene_step",
+)
 SETTINGS = {
     "fusion emitters (XLA's default)": "--xla_cpu_use_fusion_emitters=true",
     "classic emitters (the tests')": "--xla_cpu_use_fusion_emitters=false",
@@ -106,6 +122,39 @@ def _build(program):
         actions = rng.uniform(-0.8, 0.8, (3, 7))
         actions[:, 6] = -1.0  # gripper open
         return jax.jit(jax.value_and_grad(loss)), (jnp.asarray(actions, jnp.float32),)
+    if program in ("mjx_jacobian", "arm_correct"):
+        import jaxsafe.scenes as scenes
+        from jaxsafe.dynamics.mjx import MJXPredictor
+
+        env = scenes.make("spatial_1_level_II")
+        state = env.reset(0)
+        predictor = MJXPredictor.from_env(env, links=True)
+        rng = np.random.default_rng(5)
+        actions = rng.uniform(-0.8, 0.8, (10, 7))
+        actions[:, 6] = -1.0  # gripper open
+        actions = jnp.asarray(actions, jnp.float32)
+        if program == "mjx_jacobian":
+
+            def rollout(delta):
+                arm = predictor(actions.at[:, :3].add(delta), state)
+                return jnp.concatenate([arm.ee[:, None], arm.seg_a, arm.seg_b], axis=1)
+
+            return jax.jit(jax.jacfwd(rollout)), (jnp.zeros((10, 3), jnp.float32),)
+        obstacles = env.obstacle_spheres(state)
+        config = jaxsafe.SafetyConfig(d_safe=0.01, gamma=0.9)
+
+        def solve(a):
+            return jaxsafe.correct(a, state, obstacles, config, predictor, polish=False).actions
+
+        return jax.jit(solve), (actions,)
+    if program == "scene_step":
+        import jaxsafe.scenes as scenes
+
+        env = scenes.make("long_2_level_II")
+        states = jax.jit(jax.vmap(env.reset))(jnp.arange(64))
+        step = jax.jit(jax.vmap(env.step))
+        action = jnp.zeros((64, 7), jnp.float32).at[:, 0].set(0.5)
+        return step, (states, action)
     raise ValueError(f"unknown program {program!r}; expected one of {PROGRAMS}")
 
 

@@ -21,11 +21,21 @@ from typing import Any
 import jax
 import numpy as np
 
-__all__ = ["call"]
+__all__ = ["call", "call_with", "jit_with", "at_top_level"]
 
 
 def call(fun: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
     """`fun(*args, **kwargs)`, run as the compiled program for its static parts."""
+    return call_with(None, fun, *args, **kwargs)
+
+
+def call_with(
+    compiler_options: dict[str, Any] | None, fun: Callable[..., Any], *args: Any, **kwargs: Any
+) -> Any:
+    """`call`, the program compiled with XLA `compiler_options` (e.g.
+    `jaxsafe.mjx_compiler_options()`; None or {}: XLA's defaults). Inside a user's `jit`,
+    `vmap` or `grad` the program is traced inline, without them (JAX takes compiler options
+    on top-level programs only): the options of the user's program apply."""
     leaves, treedef = jax.tree_util.tree_flatten((args, kwargs))
     traced = tuple(isinstance(x, (jax.Array, np.ndarray, np.generic)) for x in leaves)
     static = tuple(None if t else x for x, t in zip(leaves, traced, strict=True))
@@ -34,11 +44,54 @@ def call(fun: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
         hash(signature)
     except TypeError:
         return fun(*args, **kwargs)
-    return _program(signature, [x for x, t in zip(leaves, traced, strict=True) if t])
+    if compiler_options and not _at_top_level(leaves):
+        compiler_options = None  # JAX compiles only top-level programs with options
+    program = _program(tuple(sorted((compiler_options or {}).items())))
+    return program(signature, [x for x, t in zip(leaves, traced, strict=True) if t])
 
 
-@functools.partial(jax.jit, static_argnums=0)
-def _program(signature, inputs):
+def jit_with(
+    options: Callable[[], dict[str, Any]], fun: Callable[..., Any], **jit_kwargs: Any
+) -> Callable[..., Any]:
+    """`jax.jit(fun, **jit_kwargs)` whose top-level calls compile with `options()` (asked at
+    call time, when the backend is known, not at import; e.g. `mjx_compiler_options`).
+    Inside a caller's transformation it is traced into the caller's program."""
+
+    @functools.cache
+    def jitted(opts: tuple[tuple[str, Any], ...]):
+        return jax.jit(fun, compiler_options=dict(opts) or None, **jit_kwargs)
+
+    def call(*args: Any) -> Any:
+        opts = options() if _at_top_level(jax.tree_util.tree_leaves(args)) else {}
+        return jitted(tuple(sorted(opts.items())))(*args)
+
+    return call
+
+
+def at_top_level(tree: Any = ()) -> bool:
+    """True outside every JAX transformation (no jit, vmap or grad is tracing), where a
+    `jax.jit` may carry `compiler_options`; False inside one, and wherever that cannot be
+    told."""
+    return _at_top_level(jax.tree_util.tree_leaves(tree))
+
+
+def _at_top_level(leaves) -> bool:
+    if any(isinstance(x, jax.core.Tracer) for x in leaves):
+        return False
+    try:
+        from jax._src.core import trace_state_clean
+    except ImportError:  # a private name: without it, assume a transformation
+        return False
+    return bool(trace_state_clean())
+
+
+@functools.cache
+def _program(options: tuple[tuple[str, Any], ...]):
+    """The jitted runner for one set of compiler options (its cache holds the programs)."""
+    return jax.jit(_run, static_argnums=0, compiler_options=dict(options) or None)
+
+
+def _run(signature, inputs):
     fun, treedef, traced, static = signature
     it = iter(inputs)
     args, kwargs = jax.tree_util.tree_unflatten(

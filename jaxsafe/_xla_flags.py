@@ -22,7 +22,9 @@ Three settings:
               programs faster but runs the batched sampler slower (docs/cpu.md has the
               measurements): worth it where compiling dominates (a test suite, one-off
               runs). Added only where the installed XLA knows the flag, since XLA aborts
-              the process on a flag it does not know.
+              the process on a flag it does not know. MJX programs, which run one to two
+              orders of magnitude faster with the classic emitters, get them per program
+              instead (`mjx_compiler_options`), unless XLA_FLAGS already chooses them.
 The flags are read once, when JAX creates its first backend; later changes do nothing, so
 `configure_cpu` then warns and leaves the environment alone. On a GPU they are inert.
 """
@@ -42,6 +44,7 @@ __all__ = [
     "EIGEN_SINGLE_THREAD_FLAG",
     "CLASSIC_EMITTERS_FLAG",
     "configure_cpu",
+    "mjx_compiler_options",
     "xla_knows",
     "enable_cpu_fast_math",
     "backend_initialised",
@@ -108,8 +111,10 @@ def configure_cpu(
         hang of vmapped programs in XLA's multithreaded Eigen pool (docs/cpu.md); True
         keeps XLA's default threading.
       classic_emitters: True adds `--xla_cpu_use_fusion_emitters=false` where the installed
-        XLA knows the flag: faster compiles, a slower batched sampler (docs/cpu.md); for
-        compile-bound work such as a test suite. False (default) keeps XLA's emitters.
+        XLA knows the flag, for every program: faster compiles, a slower batched sampler
+        (docs/cpu.md); for compile-bound work such as a test suite. False (default) keeps
+        XLA's emitters, except in the MJX programs jaxsafe compiles itself, which ask for
+        the classic ones per program (`mjx_compiler_options`).
     Returns:
       True if `XLA_FLAGS` was changed now. Once JAX has started a backend the flags can no
       longer take effect: then it warns (RuntimeWarning), changes nothing, returns False.
@@ -137,6 +142,36 @@ def configure_cpu(
         return False
     os.environ["XLA_FLAGS"] = " ".join([*current.split(), *missing])
     return True
+
+
+def mjx_compiler_options(platform: str | None = None) -> dict[str, bool]:
+    """XLA options for one program that runs MJX on the CPU: the classic emitters.
+
+    For MJX's kinematics and physics, XLA's newer CPU fusion emitters generate very slow
+    code once the program is batched: forward-mode derivatives of the arm rollout (the
+    dense solvers' linearisation) ran about 100x slower than with the classic emitters, a
+    correction with the MJX predictor 45x, and 64 tabletop worlds' physics 2.9x (docs/cpu.md,
+    benchmarks/results/xla_cpu_flags_cpu.md). The option applies to the one program it is
+    compiled into (`jax.jit(..., compiler_options=...)`), so the rest of the process keeps
+    XLA's emitters: jaxsafe compiles its MJX programs with it (the scene's step and reset,
+    the episode pools, `correct` and `sample` with an `MJXPredictor`). Wrap your own MJX
+    programs the same way: `jax.jit(f, compiler_options=jaxsafe.mjx_compiler_options())`.
+
+    Args:
+      platform: the platform the program runs on; None: JAX's default backend.
+    Returns:
+      `{"xla_cpu_use_fusion_emitters": False}` on the CPU; `{}` on other platforms, where
+      the installed XLA lacks the option, or where `XLA_FLAGS` already sets it (the user's
+      choice wins, process-wide).
+    """
+    name = _flag_name(CLASSIC_EMITTERS_FLAG).lstrip("-")
+    if name in os.environ.get("XLA_FLAGS", "") or not xla_knows(CLASSIC_EMITTERS_FLAG):
+        return {}
+    if platform is None:
+        import jax
+
+        platform = jax.default_backend()
+    return {name: False} if platform == "cpu" else {}
 
 
 def enable_cpu_fast_math() -> bool:

@@ -35,6 +35,7 @@ import numpy as np
 
 from jaxsafe import _checks, _jit, barriers, geometry, solvers
 from jaxsafe.dynamics import SingleIntegrator
+from jaxsafe.dynamics.protocol import compiler_options
 
 __all__ = ["Sample", "sample", "METHODS"]
 
@@ -296,7 +297,8 @@ def sample(
         solver_options,
         guide_iters,
     )
-    return _jit.call(
+    return _jit.call_with(
+        compiler_options(predictor),
         _draw,
         velocity_fn,
         key,

@@ -311,6 +311,68 @@ def test_xla_knows_the_flags_of_the_installed_xla():
     assert not _xla_flags.xla_knows("--xla_cpu_enable_quantum_tunnelling=true")
 
 
+_MJX_OPTIONS = textwrap.dedent(
+    """
+    import json
+    from jaxsafe import _xla_flags
+    print(json.dumps({"cpu": _xla_flags.mjx_compiler_options(),
+                      "gpu": _xla_flags.mjx_compiler_options("gpu")}))
+    """
+)
+
+
+@pytest.mark.parametrize("user_flags", [None, "--xla_cpu_use_fusion_emitters=true"])
+def test_mjx_programs_ask_for_the_classic_emitters_on_the_cpu_only(user_flags):
+    # Per program (jax.jit's compiler_options), on the CPU, where this XLA knows the option,
+    # and only where the user has not chosen the emitters in XLA_FLAGS (then theirs apply).
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["JAX_PLATFORMS"] = "cpu"
+    if user_flags is not None:
+        env["XLA_FLAGS"] = user_flags
+    out = subprocess.run(
+        [sys.executable, "-c", _MJX_OPTIONS], env=env, capture_output=True, text=True, timeout=300
+    )
+    assert out.returncode == 0, out.stderr
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    known = _xla_flags.xla_knows(_xla_flags.CLASSIC_EMITTERS_FLAG)
+    expected = {"xla_cpu_use_fusion_emitters": False} if known and user_flags is None else {}
+    assert got == {"cpu": expected, "gpu": {}}
+
+
+def test_compiler_options_reach_the_compiled_program():
+    import jax.numpy as jnp
+
+    from jaxsafe import _jit
+    from jaxsafe.dynamics.protocol import compiler_options
+
+    def f(x, scale):
+        return jnp.sin(x) * scale
+
+    x = jnp.linspace(0.0, 1.0, 5)
+    plain = _jit.call(f, x, 2.0)
+    assert jnp.array_equal(_jit.call_with({}, f, x, 2.0), plain)
+    # XLA rejects an option it does not define: the options are handed to the compiler.
+    with pytest.raises(Exception, match="xla_cpu_no_such_option"):
+        _jit.call_with({"xla_cpu_no_such_option": True}, f, x, 3.0)
+    # Inside a transformation the program is traced into the caller's, without options
+    # (JAX takes them on top-level programs only), so even an unknown one is not seen.
+    import jax
+
+    inside = jax.jit(lambda y: _jit.call_with({"xla_cpu_no_such_option": True}, f, y, 2.0))
+    assert jnp.allclose(inside(x), plain)
+    batched = jax.vmap(lambda y: _jit.call_with({"xla_cpu_no_such_option": True}, f, y, 2.0))
+    assert jnp.allclose(batched(x), plain)
+    # The same for a function jitted with options asked at call time.
+    step = _jit.jit_with(lambda: {"xla_cpu_no_such_option": True}, f, static_argnums=1)
+    with pytest.raises(Exception, match="xla_cpu_no_such_option"):
+        step(x, 2.0)
+    assert jnp.allclose(jax.jit(lambda y: step(y, 2.0))(x), plain)
+    assert jnp.array_equal(_jit.jit_with(dict, f, static_argnums=1)(x, 2.0), plain)
+    # A predictor's own options, or none.
+    assert compiler_options(lambda a, s: a) == {}
+    assert compiler_options(type("P", (), {"compiler_options": {"a": 1}})()) == {"a": 1}
+
+
 def _markdown_links(path: pathlib.Path) -> list[str]:
     """Relative link targets of a markdown file (no URLs, no in-page anchors)."""
     targets = re.findall(r"\]\(([^)\s]+)\)", path.read_text())

@@ -78,6 +78,8 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from jaxsafe._xla_flags import mjx_compiler_options
+
 __all__ = ["run", "OUTCOMES", "default_block", "init_distributed", "is_writer"]
 
 # Fields of the final `State` returned per episode.
@@ -144,7 +146,11 @@ def _programs(base, begin, segment, has_context, keep_rows, devices, block):
         local = jax.shard_map(
             jax.vmap(f), mesh=mesh, in_specs=P(_AXIS), out_specs=P(_AXIS), check_vma=False
         )
-        return jax.jit(local, in_shardings=sharding, out_shardings=sharding)
+        # MJX on the CPU: XLA's classic emitters for this program (mjx_compiler_options).
+        options = mjx_compiler_options(devices[0].platform) or None
+        return jax.jit(
+            local, in_shardings=sharding, out_shardings=sharding, compiler_options=options
+        )
 
     programs = (per_device(begin_one), per_device(segment_one), per_device(_select_one))
     _PROGRAMS[key] = (base, *programs, sharding)

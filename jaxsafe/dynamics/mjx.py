@@ -107,6 +107,14 @@ class MJXPredictor:
         """The predictor of a scene that offers one (`env.predictor(links, normalizer)`)."""
         return env.predictor(links=links, normalizer=normalizer)
 
+    @property
+    def compiler_options(self) -> dict[str, bool]:
+        """XLA options for the programs this predictor runs in: the classic emitters on
+        the CPU (`jaxsafe.mjx_compiler_options`; about 45x faster corrections)."""
+        from jaxsafe._xla_flags import mjx_compiler_options
+
+        return mjx_compiler_options()
+
     def with_links(self, links: bool = True) -> "MJXPredictor":
         return dataclasses.replace(self, links=links)
 

@@ -10,6 +10,11 @@ that is an integrator in the chunk's translation, affine step by step and axis b
 `jaxsafe.correct(method="auto")` solves it with the banded interior point
 (`jaxsafe.solvers.interior`); any other predictor gets a dense method. `SingleIntegrator`
 and the point robot's planar integrator implement it, and so can a user's model.
+
+A predictor may also carry `compiler_options`, a dict of XLA options for the programs it
+runs in: `jaxsafe.correct` and `jaxsafe.sample` compile their own program with them
+(`MJXPredictor` asks for XLA's classic CPU emitters, `jaxsafe.mjx_compiler_options`).
+Inside a user's `jit` the user's options apply.
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ from typing import Protocol, runtime_checkable
 
 import jax
 
-__all__ = ["AffinePredictor"]
+__all__ = ["AffinePredictor", "compiler_options"]
 
 
 @runtime_checkable
@@ -33,3 +38,8 @@ class AffinePredictor(Protocol):
     def __call__(self, actions: jax.Array, state: jax.Array) -> jax.Array: ...
 
     def step_gains(self, actions: jax.Array) -> jax.Array: ...
+
+
+def compiler_options(predictor) -> dict:
+    """The XLA options a predictor asks its programs to be compiled with ({} if none)."""
+    return dict(getattr(predictor, "compiler_options", None) or {})

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxsafe import _checks, _jit, barriers, geometry
-from jaxsafe.dynamics.protocol import AffinePredictor
+from jaxsafe.dynamics.protocol import AffinePredictor, compiler_options
 from jaxsafe.solvers import _implicit, auglag, interior, problem, sqp
 from jaxsafe.solvers.problem import Correction, Status
 
@@ -478,4 +478,15 @@ def correct(
     bound = None
     if action_bound is not None:
         bound = jnp.asarray(action_bound, actions.dtype)
-    return _jit.call(_solve, opts, actions, p0, obstacles, config, predictor, init, bound)
+    return _jit.call_with(
+        compiler_options(predictor),
+        _solve,
+        opts,
+        actions,
+        p0,
+        obstacles,
+        config,
+        predictor,
+        init,
+        bound,
+    )

@@ -51,7 +51,8 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from jaxsafe import geometry
+from jaxsafe import _jit, geometry
+from jaxsafe._xla_flags import mjx_compiler_options
 from jaxsafe.dynamics import mjx as mjx_dynamics
 from jaxsafe.dynamics.normalize import IdentityNormalizer
 from jaxsafe.scenes.tabletop import ENV_NAMES, panda, suites
@@ -665,8 +666,9 @@ def _committed(tree, like):
     return jax.tree_util.tree_map(commit, tree)
 
 
-_reset_jit = jax.jit(_reset_fn, static_argnums=(2,))
-_step_jit = jax.jit(_step_fn, static_argnums=(2, 3, 4))
+# MJX on the CPU: XLA's classic emitters for these programs (mjx_compiler_options).
+_reset_jit = _jit.jit_with(mjx_compiler_options, _reset_fn, static_argnums=(2,))
+_step_jit = _jit.jit_with(mjx_compiler_options, _step_fn, static_argnums=(2, 3, 4))
 
 
 def build(
