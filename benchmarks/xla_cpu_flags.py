@@ -3,7 +3,7 @@
 `jaxsafe.configure_cpu(classic_emitters=True)` adds `--xla_cpu_use_fusion_emitters=false`
 (XLA's classic elemental emitters instead of its newer fusion emitters); the test suite
 takes it, the library's default does not. This script is the measurement behind that
-choice. Nine programs, each built, lowered, compiled and timed in a fresh
+choice. Eight programs, each built, lowered, compiled and timed in a fresh
 process per setting (no compilation cache), the two settings alternating round by round
 so that the machine's drift over minutes falls on both alike:
 
@@ -18,8 +18,6 @@ so that the machine's drift over minutes falls on both alike:
             entries: the linearisation the dense solvers make of an arm predictor
   arm_correct   jit(jaxsafe.correct) of a 10-action chunk with that predictor (the
             augmented Lagrangian, `"auto"`'s method for it; without the fallbacks)
-  scene_step    jit(vmap(Tabletop.step)) of 64 worlds of long_2_level_II (5 physics
-            steps and the arm's IK per control step)
 
 Per program and setting: tracing + lowering, XLA compile, and the fastest and median call
 (after one warm-up; at least 10 calls and 2 s). Everything else is configure_cpu's
@@ -55,7 +53,6 @@ PROGRAMS = (
     "mjx_grad",
     "mjx_jacobian",
     "arm_correct",
-    "scene_step",
 )
 SETTINGS = {
     "fusion emitters (XLA's default)": "--xla_cpu_use_fusion_emitters=true",
@@ -147,14 +144,6 @@ def _build(program):
             return jaxsafe.correct(a, state, obstacles, config, predictor, polish=False).actions
 
         return jax.jit(solve), (actions,)
-    if program == "scene_step":
-        import jaxsafe.scenes as scenes
-
-        env = scenes.make("long_2_level_II")
-        states = jax.jit(jax.vmap(env.reset))(jnp.arange(64))
-        step = jax.jit(jax.vmap(env.step))
-        action = jnp.zeros((64, 7), jnp.float32).at[:, 0].set(0.5)
-        return step, (states, action)
     raise ValueError(f"unknown program {program!r}; expected one of {PROGRAMS}")
 
 
