@@ -121,6 +121,7 @@ def main(argv=None) -> None:
     from tqdm.auto import tqdm  # a runtime dependency
 
     combos = [(f, m, b) for f in args.fields for m in args.methods for b in args.batch_sizes]
+    table = ""
     for field_name, method, batch in tqdm(combos, desc="configurations"):
         field = fields[field_name]
 
@@ -168,6 +169,18 @@ def main(argv=None) -> None:
             }
         )
 
+        tqdm.write(
+            f"{field_name} {method} batch {batch}: {batch / seconds:,.0f}/s, "
+            f"{1e3 * seconds / batch:.3g} ms per chunk (compile {compile_s:.0f} s)"
+        )
+        # Written after every configuration: a run stopped at a time limit keeps its rows.
+        table = _report(rows, args)
+    print(table)
+
+
+def _report(rows, args) -> str:
+    """Ratios to unguided, the markdown table (a cell not measured yet: "-"), and the
+    results files; returns the table."""
     base = {(r["field"], r["batch"]): r["seconds_per_call"] for r in rows if r["method"] == "none"}
     for r in rows:
         ref = base.get((r["field"], r["batch"]))
@@ -183,7 +196,12 @@ def main(argv=None) -> None:
         for m in args.methods:
             cells = []
             for b in args.batch_sizes:
-                r = next(x for x in rows if (x["field"], x["method"], x["batch"]) == (f, m, b))
+                r = next(
+                    (x for x in rows if (x["field"], x["method"], x["batch"]) == (f, m, b)), None
+                )
+                if r is None:
+                    cells.append("-")
+                    continue
                 ratio = f" ({r['ratio_to_unguided']:.1f}x)" if r["ratio_to_unguided"] else ""
                 share = f", {100 * r['corrected_share']:.0f} % corrected" if m != "none" else ""
                 cells.append(
@@ -206,7 +224,7 @@ def main(argv=None) -> None:
         table,
         args.out,
     )
-    print(table)
+    return table
 
 
 if __name__ == "__main__":
