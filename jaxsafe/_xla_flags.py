@@ -164,14 +164,14 @@ def mjx_compiler_options(platform: str | None = None) -> dict[str, bool]:
       the installed XLA lacks the option, or where `XLA_FLAGS` already sets it (the user's
       choice wins, process-wide).
     """
-    name = _flag_name(CLASSIC_EMITTERS_FLAG).lstrip("-")
-    if name in os.environ.get("XLA_FLAGS", "") or not xla_knows(CLASSIC_EMITTERS_FLAG):
-        return {}
     if platform is None:
         import jax
 
         platform = jax.default_backend()
-    return {name: False} if platform == "cpu" else {}
+    name = _flag_name(CLASSIC_EMITTERS_FLAG).lstrip("-")
+    if platform != "cpu" or name in os.environ.get("XLA_FLAGS", ""):
+        return {}
+    return {name: False} if xla_knows(CLASSIC_EMITTERS_FLAG) else {}
 
 
 def enable_cpu_fast_math() -> bool:
