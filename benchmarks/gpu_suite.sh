@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The GPU figures of the solver issue, in one device call of at most ~570 s (results under
-# $1, default benchmarks/results; sampler_convergence.py writes to benchmarks/results): the sampler's throughput at batch 8192 and 1 with the
-# default solver, the solver table against SLSQP, and the post-hoc method's convergence
-# (trajectory's is in sampler_convergence_gpu). Expects jaxsafe importable (PYTHONPATH)
+# $1, default benchmarks/results; sampler_convergence.py writes to benchmarks/results):
+# the sampler's throughput at batch 8192 and 1 with the default solver, the solver table
+# against SLSQP, and the post-hoc method's convergence (trajectory's is in
+# sampler_convergence_gpu). Expects jaxsafe importable (PYTHONPATH)
 # and mujoco, mujoco-mjx, jaxopt, tqdm installed. Each step has its own time limit, so one
 # slow step cannot starve the rest; sampler_throughput.py writes after every configuration.
 # On one H100 (jax 0.11.2) sampler_convergence took 166 s for trajectory's 4,096 draws.

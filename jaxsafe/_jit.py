@@ -21,7 +21,7 @@ from typing import Any
 import jax
 import numpy as np
 
-__all__ = ["call", "call_with", "jit_with", "at_top_level"]
+__all__ = ["call", "call_with", "jit_with"]
 
 
 def call(fun: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
@@ -68,14 +68,10 @@ def jit_with(
     return call
 
 
-def at_top_level(tree: Any = ()) -> bool:
+def _at_top_level(leaves) -> bool:
     """True outside every JAX transformation (no jit, vmap or grad is tracing), where a
     `jax.jit` may carry `compiler_options`; False inside one, and wherever that cannot be
     told."""
-    return _at_top_level(jax.tree_util.tree_leaves(tree))
-
-
-def _at_top_level(leaves) -> bool:
     if any(isinstance(x, jax.core.Tracer) for x in leaves):
         return False
     try:

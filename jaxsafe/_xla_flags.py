@@ -22,9 +22,9 @@ Three settings:
               programs faster but runs the batched sampler slower (docs/cpu.md has the
               measurements): worth it where compiling dominates (a test suite, one-off
               runs). Added only where the installed XLA knows the flag, since XLA aborts
-              the process on a flag it does not know. MJX programs, which run one to two
-              orders of magnitude faster with the classic emitters, get them per program
-              instead (`mjx_compiler_options`), unless XLA_FLAGS already chooses them.
+              the process on a flag it does not know. MJX programs, which run far faster
+              with the classic emitters, get them per program instead
+              (`mjx_compiler_options`), unless XLA_FLAGS already chooses them.
 The flags are read once, when JAX creates its first backend; later changes do nothing, so
 `configure_cpu` then warns and leaves the environment alone. On a GPU they are inert.
 """
@@ -148,10 +148,9 @@ def mjx_compiler_options(platform: str | None = None) -> dict[str, bool]:
     """XLA options for one program that runs MJX on the CPU: the classic emitters.
 
     For MJX's kinematics and physics, XLA's newer CPU fusion emitters generate very slow
-    code once the program is batched: forward-mode derivatives of the arm rollout (the
-    dense solvers' linearisation) ran about 100x slower than with the classic emitters, a
-    correction with the MJX predictor 45x, and 64 tabletop worlds' physics 2.9x (docs/cpu.md,
-    benchmarks/results/xla_cpu_flags_cpu.md). The option applies to the one program it is
+    code once the program is batched, above all for the forward-mode derivatives of the arm
+    rollout that the dense solvers linearise with (the measurements: docs/cpu.md,
+    benchmarks/results/xla_cpu_flags_cpu_mjx.md). The option applies to the one program it is
     compiled into (`jax.jit(..., compiler_options=...)`), so the rest of the process keeps
     XLA's emitters: jaxsafe compiles its MJX programs with it (the scene's step and reset,
     the episode pools, `correct` and `sample` with an `MJXPredictor`). Wrap your own MJX

@@ -110,7 +110,7 @@ class MJXPredictor:
     @property
     def compiler_options(self) -> dict[str, bool]:
         """XLA options for the programs this predictor runs in: the classic emitters on
-        the CPU (`jaxsafe.mjx_compiler_options`; about 45x faster corrections)."""
+        the CPU (`jaxsafe.mjx_compiler_options`; docs/cpu.md)."""
         from jaxsafe._xla_flags import mjx_compiler_options
 
         return mjx_compiler_options()
