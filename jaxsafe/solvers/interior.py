@@ -486,7 +486,11 @@ def _put_lanes(tree, idx, part):
 # the end, and each is scattered back into its parent. Every lane's iterates are its own,
 # so the answers are those of the plain loop; each stage compiles another copy of the
 # iteration, so a quarter rather than a half: as fast, in half the compile time
-# (docs/solvers.md). Only for batches of at least 4 * _COMPACT_MIN_LANES lanes.
+# (docs/solvers.md). Only for batches of at least 4 * _COMPACT_MIN_LANES lanes, and only on
+# the CPU, where an iteration costs in proportion to its lanes: on a GPU an iteration's time
+# is its kernel launches whatever the lanes (one H100: 3.3 ms for 1024 chunks, 4.1 ms for
+# 8192), so the stages saved nothing there and their copies of the iteration multiplied the
+# compile time (the sampler at batch 8192 did not compile in 110 s).
 _COMPACT_KEEP = 0.25
 _COMPACT_MIN_LANES = 32
 
@@ -495,7 +499,7 @@ def _compaction_sizes(num):
     """The gathered batches' sizes for a batch of `num` lanes, largest first (each a
     `_lane_count`)."""
     sizes = []
-    if num < 4 * _COMPACT_MIN_LANES:
+    if num < 4 * _COMPACT_MIN_LANES or jax.default_backend() != "cpu":
         return ()
     while num * _COMPACT_KEEP >= _COMPACT_MIN_LANES:
         num = _lane_count(round(num * _COMPACT_KEEP))

@@ -1,0 +1,195 @@
+"""Compile time and run time of `jaxsafe.correct` and `jaxsafe.sample` by batch size.
+
+Each configuration runs in its own process under its own time limit, so that one slow
+compile cannot take the others with it, and the results are written after every
+configuration. Per configuration: seconds to trace and lower, to compile, the first call
+and the median of repeated calls (one program), and for the solver how many chunks the
+method left to the fallbacks (`polish`).
+
+  python benchmarks/compile_and_run.py --parts correct sample --batch-sizes 1 1024 8192
+
+The corrections are the solver benchmark's "paper" instances (benchmarks/solver_vs_slsqp.py,
+padded to K = 4); the sampler is sampler_throughput.py's (the 4 x 512 MLP field, two
+spheres, `method="trajectory"`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _common import RESULTS, write_results  # noqa: E402
+
+PARTS = ("correct", "correct_nopolish", "sample", "sample_nopolish")
+
+
+def _one(part: str, batch: int) -> dict:
+    """Measures one configuration in this process; returns its row."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import jaxsafe
+
+    polish = not part.endswith("_nopolish")
+    if part.startswith("correct"):
+        import solver_vs_slsqp as bench
+
+        instances = bench.make_instances(max(batch, 256), "paper", seed=0)
+        reps = [instances[i % len(instances)] for i in range(batch)]
+        b = bench._stack(reps, jnp.float32)
+        config = jaxsafe.SafetyConfig(
+            semi_axes=jnp.asarray(bench.SEMI_AXES, jnp.float32),
+            d_safe=jnp.float32(0.01),
+            gamma=jnp.float32(0.5),
+        )
+        predictor = jaxsafe.SingleIntegrator(dt=0.05, scale=bench.STEP / 0.05)
+
+        def one(actions, p0, centers, radii):
+            c = jaxsafe.correct(
+                actions, p0, jaxsafe.Spheres(centers, radii), config, predictor, polish=polish
+            )
+            return c.actions, c.status
+
+        fn = jax.jit(jax.vmap(one))
+        args = (b["actions"], b["p0"], b["centers"], b["radii"])
+    else:
+        import sampler_throughput as st
+
+        obstacles, config, predictor = st._scene()
+        field = st._fields()["mlp_4x512"]
+        obs = jnp.zeros((st.OBS_DIM,))
+
+        def one(key):
+            s = jaxsafe.sample(
+                field,
+                key,
+                obs,
+                jnp.zeros(3),
+                obstacles,
+                config,
+                predictor,
+                method="trajectory",
+                num_steps=st.N,
+                horizon=st.H,
+                action_dim=st.D,
+                solver_options={"polish": polish},
+            )
+            return s.actions, s.correction_norm
+
+        fn = jax.jit(jax.vmap(one))
+        args = (jax.random.split(jax.random.key(1), batch),)
+
+    t = time.perf_counter()
+    lowered = fn.lower(*args)
+    lower_s = time.perf_counter() - t
+    t = time.perf_counter()
+    compiled = lowered.compile()
+    compile_s = time.perf_counter() - t
+    t = time.perf_counter()
+    out = jax.block_until_ready(compiled(*args))
+    first_s = time.perf_counter() - t
+    times = []
+    start = time.perf_counter()
+    while len(times) < 3 or (time.perf_counter() - start < 1.0 and len(times) < 50):
+        t = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        times.append(time.perf_counter() - t)
+    run_s = statistics.median(times)
+    row = {
+        "part": part,
+        "batch": batch,
+        "lower_seconds": lower_s,
+        "compile_seconds": compile_s,
+        "first_call_seconds": first_s,
+        "seconds_per_call": run_s,
+        "chunks_per_second": batch / run_s,
+        "repeats": len(times),
+    }
+    if part.startswith("correct"):
+        status = np.asarray(out[1])
+        row["status_counts"] = {
+            jaxsafe.Status(int(v)).name: int((status == v).sum()) for v in np.unique(status)
+        }
+    return row
+
+
+def _markdown(rows) -> str:
+    lines = [
+        "| part | batch | lower s | compile s | first call s | per call ms | chunks/s | statuses |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for r in rows:
+        if "error" in r:
+            lines.append(f"| {r['part']} | {r['batch']} | {r['error']} | | | | | |")
+            continue
+        statuses = ", ".join(f"{k} {v}" for k, v in r.get("status_counts", {}).items())
+        lines.append(
+            f"| {r['part']} | {r['batch']} | {r['lower_seconds']:.1f} | "
+            f"{r['compile_seconds']:.1f} | {r['first_call_seconds']:.2f} | "
+            f"{1e3 * r['seconds_per_call']:.3g} | {r['chunks_per_second']:,.0f} | {statuses} |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--parts", nargs="+", default=list(PARTS), choices=PARTS)
+    parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 1024, 8192])
+    parser.add_argument(
+        "--timeout", type=float, default=150.0, help="seconds per configuration (its process)"
+    )
+    parser.add_argument("--tag", default=None, help="results name suffix (default: backend)")
+    parser.add_argument("--out", type=Path, default=RESULTS)
+    parser.add_argument("--note", default="", help="what the record cannot see (shared machine)")
+    parser.add_argument("--child", nargs=2, metavar=("PART", "BATCH"), help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+
+    if args.child:
+        print(json.dumps(_one(args.child[0], int(args.child[1]))), flush=True)
+        return
+
+    import jax
+
+    tag = args.tag or jax.default_backend()
+    rows = []
+    for part in args.parts:
+        for batch in args.batch_sizes:
+            cmd = [sys.executable, __file__, "--child", part, str(batch)]
+            t = time.perf_counter()
+            try:
+                proc = subprocess.run(
+                    cmd, capture_output=True, text=True, timeout=args.timeout, env=os.environ
+                )
+                lines = [x for x in proc.stdout.splitlines() if x.startswith("{")]
+                if proc.returncode == 0 and lines:
+                    row = json.loads(lines[-1])
+                else:
+                    tail = proc.stderr.strip().splitlines()[-1:] or ["no output"]
+                    row = {"part": part, "batch": batch, "error": f"failed: {tail[0][:120]}"}
+            except subprocess.TimeoutExpired:
+                row = {"part": part, "batch": batch, "error": f"over {args.timeout:.0f} s"}
+            row["wall_seconds"] = time.perf_counter() - t
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+            table = _markdown(rows)
+            write_results(
+                f"compile_and_run_{tag}",
+                {"rows": rows, "timeout_seconds": args.timeout},
+                "# Compile and run time by batch size\n\n" + table,
+                args.out,
+                note=args.note,
+            )
+    print(table)
+
+
+if __name__ == "__main__":
+    main()
