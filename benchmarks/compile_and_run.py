@@ -3,10 +3,15 @@
 Each configuration runs in its own process under its own time limit, so that one slow
 compile cannot take the others with it, and the results are written after every
 configuration. Per configuration: seconds to trace and lower, to compile, the first call
-and the median of repeated calls (one program), and for the solver how many chunks the
-method left to the fallbacks (`polish`).
+and the median of repeated calls (one program), the statuses of the solver's chunks, and
+the sampler's share of corrected draws (batch 1 cycles over 16 draws, as
+sampler_throughput.py does, so that it times corrections rather than one draw that may
+need none). `--settings` runs every configuration once per XLA flag setting
+(`NAME=FLAGS`, appended to XLA_FLAGS in that configuration's process; `default` adds none).
 
   python benchmarks/compile_and_run.py --parts correct sample --batch-sizes 1 1024 8192
+  python benchmarks/compile_and_run.py --parts sample --batch-sizes 1 \
+      --settings default "graphs_off=--xla_gpu_enable_command_buffer="
 
 The corrections are the solver benchmark's "paper" instances (benchmarks/solver_vs_slsqp.py,
 padded to K = 4); the sampler is sampler_throughput.py's (the 4 x 512 MLP field, two
@@ -29,6 +34,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import RESULTS, write_results  # noqa: E402
 
 PARTS = ("correct", "correct_nopolish", "sample", "sample_nopolish")
+# Batch 1 of the sampler cycles over this many draws (keys), one per call.
+SINGLE_DRAWS = 16
 
 
 def _one(part: str, batch: int) -> dict:
@@ -61,6 +68,7 @@ def _one(part: str, batch: int) -> dict:
 
         fn = jax.jit(jax.vmap(one))
         args = (b["actions"], b["p0"], b["centers"], b["radii"])
+        arg_sets = [args]
     else:
         import sampler_throughput as st
 
@@ -86,7 +94,10 @@ def _one(part: str, batch: int) -> dict:
             return s.actions, s.correction_norm
 
         fn = jax.jit(jax.vmap(one))
-        args = (jax.random.split(jax.random.key(1), batch),)
+        draws = SINGLE_DRAWS if batch == 1 else 1
+        key_sets = jax.random.split(jax.random.key(1), draws * batch).reshape(draws, batch)
+        arg_sets = [(k,) for k in key_sets]
+        args = arg_sets[0]
 
     t = time.perf_counter()
     lowered = fn.lower(*args)
@@ -99,9 +110,11 @@ def _one(part: str, batch: int) -> dict:
     first_s = time.perf_counter() - t
     times = []
     start = time.perf_counter()
-    while len(times) < 3 or (time.perf_counter() - start < 1.0 and len(times) < 50):
+    while len(times) < max(3, len(arg_sets)) or (
+        time.perf_counter() - start < 1.0 and len(times) < 50
+    ):
         t = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
+        jax.block_until_ready(compiled(*arg_sets[len(times) % len(arg_sets)]))
         times.append(time.perf_counter() - t)
     run_s = statistics.median(times)
     row = {
@@ -113,27 +126,35 @@ def _one(part: str, batch: int) -> dict:
         "seconds_per_call": run_s,
         "chunks_per_second": batch / run_s,
         "repeats": len(times),
+        "draws_timed": len(arg_sets) * batch,
     }
     if part.startswith("correct"):
         status = np.asarray(out[1])
         row["status_counts"] = {
             jaxsafe.Status(int(v)).name: int((status == v).sum()) for v in np.unique(status)
         }
+    else:
+        norms = np.stack([np.asarray(compiled(*a)[1]) for a in arg_sets])
+        row["corrected_share"] = float(np.mean(np.any(norms > 0, axis=-1)))
     return row
 
 
 def _markdown(rows) -> str:
     lines = [
-        "| part | batch | lower s | compile s | first call s | per call ms | chunks/s | statuses |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| setting | part | batch | lower s | compile s | first call s | per call ms | chunks/s "
+        "| statuses or corrected |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in rows:
+        head = f"| {r['setting']} | {r['part']} | {r['batch']} |"
         if "error" in r:
-            lines.append(f"| {r['part']} | {r['batch']} | {r['error']} | | | | | |")
+            lines.append(f"{head} {r['error']} | | | | | |")
             continue
         statuses = ", ".join(f"{k} {v}" for k, v in r.get("status_counts", {}).items())
+        if "corrected_share" in r:
+            statuses = f"{100 * r['corrected_share']:.0f} % of {r['draws_timed']} corrected"
         lines.append(
-            f"| {r['part']} | {r['batch']} | {r['lower_seconds']:.1f} | "
+            f"{head} {r['lower_seconds']:.1f} | "
             f"{r['compile_seconds']:.1f} | {r['first_call_seconds']:.2f} | "
             f"{1e3 * r['seconds_per_call']:.3g} | {r['chunks_per_second']:,.0f} | {statuses} |"
         )
@@ -149,6 +170,12 @@ def main(argv=None) -> None:
     )
     parser.add_argument("--tag", default=None, help="results name suffix (default: backend)")
     parser.add_argument("--out", type=Path, default=RESULTS)
+    parser.add_argument(
+        "--settings",
+        nargs="+",
+        default=["default"],
+        help="XLA flag settings, each NAME=FLAGS (appended to XLA_FLAGS) or default",
+    )
     parser.add_argument("--note", default="", help="what the record cannot see (shared machine)")
     parser.add_argument("--child", nargs=2, metavar=("PART", "BATCH"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -160,34 +187,43 @@ def main(argv=None) -> None:
     import jax
 
     tag = args.tag or jax.default_backend()
+    settings = []
+    for item in args.settings:
+        name, _, flags = item.partition("=")
+        if name != "default" and not flags:
+            parser.error(f"--settings: {item!r} is not NAME=FLAGS")
+        settings.append((name, flags))
     rows = []
-    for part in args.parts:
-        for batch in args.batch_sizes:
-            cmd = [sys.executable, __file__, "--child", part, str(batch)]
-            t = time.perf_counter()
-            try:
-                proc = subprocess.run(
-                    cmd, capture_output=True, text=True, timeout=args.timeout, env=os.environ
-                )
-                lines = [x for x in proc.stdout.splitlines() if x.startswith("{")]
-                if proc.returncode == 0 and lines:
-                    row = json.loads(lines[-1])
-                else:
-                    tail = proc.stderr.strip().splitlines()[-1:] or ["no output"]
-                    row = {"part": part, "batch": batch, "error": f"failed: {tail[0][:120]}"}
-            except subprocess.TimeoutExpired:
-                row = {"part": part, "batch": batch, "error": f"over {args.timeout:.0f} s"}
-            row["wall_seconds"] = time.perf_counter() - t
-            rows.append(row)
-            print(json.dumps(row), flush=True)
-            table = _markdown(rows)
-            write_results(
-                f"compile_and_run_{tag}",
-                {"rows": rows, "timeout_seconds": args.timeout},
-                "# Compile and run time by batch size\n\n" + table,
-                args.out,
-                note=args.note,
+    combos = [(s, p, b) for p in args.parts for b in args.batch_sizes for s in settings]
+    for (setting, flags), part, batch in combos:
+        cmd = [sys.executable, __file__, "--child", part, str(batch)]
+        env = dict(os.environ)
+        env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} {flags}".strip()
+        t = time.perf_counter()
+        try:
+            proc = subprocess.run(
+                cmd, capture_output=True, text=True, timeout=args.timeout, env=env
             )
+            lines = [x for x in proc.stdout.splitlines() if x.startswith("{")]
+            if proc.returncode == 0 and lines:
+                row = json.loads(lines[-1])
+            else:
+                tail = proc.stderr.strip().splitlines()[-1:] or ["no output"]
+                row = {"part": part, "batch": batch, "error": f"failed: {tail[0][:120]}"}
+        except subprocess.TimeoutExpired:
+            row = {"part": part, "batch": batch, "error": f"over {args.timeout:.0f} s"}
+        row.update(setting=setting, xla_flags=env["XLA_FLAGS"])
+        row["wall_seconds"] = time.perf_counter() - t
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+        table = _markdown(rows)
+        write_results(
+            f"compile_and_run_{tag}",
+            {"rows": rows, "timeout_seconds": args.timeout},
+            "# Compile and run time by batch size\n\n" + table,
+            args.out,
+            note=args.note,
+        )
     print(table)
 
 
