@@ -5,6 +5,7 @@ References are independent of the code under test: SLSQP with the analytic Jacob
 central finite differences of the solver's own output for the derivatives.
 """
 
+import functools
 import importlib.util
 import pathlib
 
@@ -355,10 +356,17 @@ def test_interior_batch_equals_single_calls(x64, monkeypatch):
     )
     predictor = jaxsafe.SingleIntegrator(**PREDICTOR_ARGS)
 
-    def one(a, p, c, r):
+    def one(a, p, c, r, feas_tol=None):
         # The interior point's own lanes: the fallbacks are tested on their own.
         return jaxsafe.correct(
-            a, p, jaxsafe.Spheres(c, r), config, predictor, method="interior", polish=False
+            a,
+            p,
+            jaxsafe.Spheres(c, r),
+            config,
+            predictor,
+            method="interior",
+            polish=False,
+            feas_tol=feas_tol,
         )
 
     args = (stack["actions"], stack["p0"], stack["centers"], stack["radii"])
@@ -366,18 +374,45 @@ def test_interior_batch_equals_single_calls(x64, monkeypatch):
     tiles, lanes = _interior._tiling(600)
     assert tiles == 1 and lanes > 600
     whole = jax.jit(jax.vmap(one))(*args)
+    # Each variant's program must be traced anew with its layout: `correct` is one cached
+    # program per static signature, so each gets its own feasibility tolerance (static),
+    # the default's value to within 1e-9 of it, and records the layout it was traced with.
+    layouts = []
+    tiling = _interior._tiling
+    monkeypatch.setattr(
+        _interior, "_tiling", lambda num: layouts.append(tiling(num)) or tiling(num)
+    )
     monkeypatch.setattr(_interior, "_TILE_LANES", 256)
-    tiles, lanes = _interior._tiling(600)
-    assert tiles > 1 and tiles * lanes > 600
-    tiled = jax.jit(jax.vmap(one))(*args)  # traced with the patched tile size
+    tiled = jax.jit(jax.vmap(functools.partial(one, feas_tol=1e-7)))(*args)
+    assert len(layouts) == 1 and layouts[0][0] > 1 and layouts[0][0] * layouts[0][1] > 600
+    # The accelerators' layout: one kernel on the whole batch, no compaction stages.
+    monkeypatch.setattr(_interior, "_compaction_sizes", lambda num: layouts.append(()) or ())
+    monkeypatch.setattr(_interior, "_tiling", lambda num: (1, num))
+    plain = jax.jit(jax.vmap(functools.partial(one, feas_tol=1e-7 * (1 + 1e-9))))(*args)
+    assert set(layouts[1:]) == {()}
     # The single calls one after another in one program (lax.map: no vmap, so no batching
     # rule; each instance runs the unbatched solver).
     single = jax.jit(lambda *a: jax.lax.map(lambda xs: one(*xs), a))(*args)
-    for batched in (whole, tiled):
+    for batched in (whole, tiled, plain):
         assert (np.asarray(batched.iterations) > 10).sum() >= 10  # the last stages ran
         np.testing.assert_allclose(batched.delta, single.delta, atol=1e-6, rtol=0)
         np.testing.assert_allclose(batched.max_violation, single.max_violation, atol=1e-9)
         assert np.abs(np.asarray(batched.iterations) - np.asarray(single.iterations)).max() <= 1
+
+
+def test_interior_layout_by_backend(monkeypatch):
+    # On the CPU a batch is padded, tiled and compacted (an iteration costs in proportion
+    # to its lanes there); on an accelerator it is one kernel of the lanes given, with no
+    # compaction stages (an iteration costs its launches; each stage is another compiled
+    # copy of the iteration).
+    from jaxsafe.solvers import interior as _interior
+
+    assert _interior._compaction_sizes(1024)
+    assert _interior._tiling(8192)[0] > 1
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert _interior._compaction_sizes(1024) == ()
+    assert _interior._compaction_sizes(65536) == ()
+    assert _interior._tiling(8192) == (1, 8192)
 
 
 def _batch(instances, dtype):
