@@ -1,22 +1,34 @@
 #!/usr/bin/env bash
-# The GPU figures of the solver issue, in one device call of at most ~570 s (results under
-# $1, default benchmarks/results; sampler_convergence.py writes to benchmarks/results):
-# the sampler's throughput at batch 8192 and 1 with the default solver, the solver table
-# against SLSQP, and the post-hoc method's convergence (trajectory's is in
-# sampler_convergence_gpu). Expects jaxsafe importable (PYTHONPATH)
-# and mujoco, mujoco-mjx, jaxopt, tqdm installed. Each step has its own time limit, so one
-# slow step cannot starve the rest; sampler_throughput.py writes after every configuration.
-# On one H100 (jax 0.11.2) sampler_convergence took 166 s for trajectory's 4,096 draws.
+# The GPU figures the solver and benchmark issues still lack, in one device call of at most
+# ~560 s (results under $1, default build/gpu): run from the repository root with jaxsafe
+# importable (PYTHONPATH) and mujoco, mujoco-mjx, jaxopt, tqdm installed. Each step has its
+# own time limit, so one slow step cannot starve the rest, and every script writes its
+# results after each configuration. One process at a time: two processes on one card both
+# preallocate most of its memory (docs/devlog.md).
+#   1. The sampler at batch 1 (16 draws) and 1024/8192 with XLA's default command buffers
+#      and with while loops and conditionals in them (CUDA graphs with conditional nodes:
+#      an iteration's launches without the host in between).
+#   2. The sampler at 8192 with and without the last correction's fallbacks.
+#   3. trajectory_arm's program (MJX predictor with link capsules): how long it compiles
+#      and one short pool, with whatever time is left.
 set -u
-out=${1:-benchmarks/results}
+out=${1:-build/gpu}
 mkdir -p "$out"
 export PYTHONUNBUFFERED=1
 nvidia-smi -L || true
-timeout 240 python3 benchmarks/sampler_throughput.py --batch-sizes 8192 1 --methods none trajectory \
-  --fields mlp_4x512 analytic --tag gpu --out "$out" 2>&1 | grep -v "warp\|it/s\]" | tail -12
-timeout 150 python3 benchmarks/solver_vs_slsqp.py --settings paper --methods auto --dtypes float32 \
-  --batch-sizes 1 1024 8192 --min-time 0.5 --out "$out/solver_vs_slsqp_gpu_auto" \
-  2>&1 | grep -v "warp\|SLSQP (" | tail -8
-timeout 170 python3 benchmarks/sampler_convergence.py --methods posthoc_trajectory --no-extras \
-  --tag gpu_posthoc 2>&1 | grep -v warp | tail -4
+t0=$(date +%s)
+graphs="graphs_while=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
+timeout 190 python3 benchmarks/compile_and_run.py --parts sample --batch-sizes 1 \
+  --settings default "$graphs" --timeout 90 --tag gpu_graphs_b1 --out "$out" 2>&1 | grep '^{' | cut -c1-300
+timeout 170 python3 benchmarks/compile_and_run.py --parts sample sample_nopolish --batch-sizes 8192 \
+  --settings default "$graphs" --timeout 80 --tag gpu_graphs_8192 --out "$out" 2>&1 | grep '^{' | cut -c1-300
+left=$((540 - ($(date +%s) - t0)))
+echo "left for trajectory_arm: $left s"
+if [ "$left" -gt 60 ]; then
+  timeout $((left - 15)) python3 benchmarks/safelibero_mjx.py --methods trajectory_arm \
+    --scenarios goal_2_level_II --free-tasks none --episodes 2 --slots 2 --step-limit 40 \
+    --no-progress --out-dir "$out/arm" --tag gpu_arm --note "GPU, benchmarks/gpu_suite.sh" \
+    2>&1 | grep -v warp | tail -12
+  echo "trajectory_arm exit ${PIPESTATUS[0]} (124: stopped at its limit) at $(($(date +%s) - t0)) s"
+fi
 ls -l "$out"
