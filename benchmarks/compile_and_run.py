@@ -72,25 +72,10 @@ def _one(part: str, batch: int) -> dict:
     else:
         import sampler_throughput as st
 
-        obstacles, config, predictor = st._scene()
         field = st._fields()["mlp_4x512"]
-        obs = jnp.zeros((st.OBS_DIM,))
 
         def one(key):
-            s = jaxsafe.sample(
-                field,
-                key,
-                obs,
-                jnp.zeros(3),
-                obstacles,
-                config,
-                predictor,
-                method="trajectory",
-                num_steps=st.N,
-                horizon=st.H,
-                action_dim=st.D,
-                solver_options={"polish": polish},
-            )
+            s = st.sample_in_setting(field, key, solver_options={"polish": polish})
             return s.actions, s.correction_norm
 
         fn = jax.jit(jax.vmap(one))

@@ -72,6 +72,27 @@ def _fields():
     return {"analytic": analytic, "mlp_4x512": mlp}
 
 
+def sample_in_setting(field, key, method="trajectory", **options):
+    """`jaxsafe.sample` of one chunk in this benchmark's setting (`_scene()`, H, D, N, a
+    zero observation) with `field`; `options` go to `sample` (solver_options, guide_iters).
+    Shared by compile_and_run.py and xla_cpu_flags.py, so that all three time one program."""
+    obstacles, config, predictor = _scene()
+    return jaxsafe.sample(
+        field,
+        key,
+        jnp.zeros((OBS_DIM,)),
+        jnp.zeros(3),
+        obstacles,
+        config,
+        predictor,
+        method=method,
+        num_steps=N,
+        horizon=H,
+        action_dim=D,
+        **options,
+    )
+
+
 # Batch 1 cycles over this many draws (keys), one per call.
 SINGLE_DRAWS = 16
 
@@ -113,10 +134,7 @@ def main(argv=None) -> None:
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args(argv)
 
-    obstacles, config, predictor = _scene()
     fields = _fields()
-    obs = jnp.zeros((OBS_DIM,))
-    p0 = jnp.zeros(3)
     rows = []
     from tqdm.auto import tqdm  # a runtime dependency
 
@@ -129,20 +147,7 @@ def main(argv=None) -> None:
             budget = {"guide_iters": None} if method == "trajectory_full" else {}
             if args.solver is not None:
                 budget["solver_options"] = {"method": args.solver}
-            return jaxsafe.sample(
-                field,
-                key,
-                obs,
-                p0,
-                obstacles,
-                config,
-                predictor,
-                method=method.removesuffix("_full"),
-                num_steps=N,
-                horizon=H,
-                action_dim=D,
-                **budget,
-            )
+            return sample_in_setting(field, key, method.removesuffix("_full"), **budget)
 
         fn = jax.jit(jax.vmap(lambda key, one=one: _timed_outputs(one(key))))
         draws = SINGLE_DRAWS if batch == 1 else 1

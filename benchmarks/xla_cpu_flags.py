@@ -82,24 +82,11 @@ def _build(program):
     if program.startswith("sampler"):
         import sampler_throughput as st
 
-        obstacles, config, predictor = st._scene()
         field = st._fields()["mlp_4x512" if "mlp" in program else "analytic"]
         batch = int(program.rpartition("_b")[2]) if "_b" in program else 64
 
         def one(key):
-            return jaxsafe.sample(
-                field,
-                key,
-                jnp.zeros((st.OBS_DIM,)),
-                jnp.zeros(3),
-                obstacles,
-                config,
-                predictor,
-                method="trajectory",
-                num_steps=st.N,
-                horizon=st.H,
-                action_dim=st.D,
-            ).actions
+            return st.sample_in_setting(field, key).actions
 
         return jax.jit(jax.vmap(one)), (jax.random.split(jax.random.key(1), batch),)
     if program == "mjx_grad":
