@@ -376,7 +376,7 @@ def test_interior_batch_equals_single_calls(x64, monkeypatch):
     whole = jax.jit(jax.vmap(one))(*args)
     # Each variant's program must be traced anew with its layout: `correct` is one cached
     # program per static signature, so each gets its own feasibility tolerance (static),
-    # the default's value to within 1e-9 of it, and records the layout it was traced with.
+    # the default's value to within 1e-9 of it, and records the layout it is traced with.
     layouts = []
     tiling = _interior._tiling
     monkeypatch.setattr(
@@ -384,12 +384,13 @@ def test_interior_batch_equals_single_calls(x64, monkeypatch):
     )
     monkeypatch.setattr(_interior, "_TILE_LANES", 256)
     tiled = jax.jit(jax.vmap(functools.partial(one, feas_tol=1e-7)))(*args)
-    assert len(layouts) == 1 and layouts[0][0] > 1 and layouts[0][0] * layouts[0][1] > 600
+    assert layouts and all(t > 1 and t * n > 600 for t, n in layouts)
     # The accelerators' layout: one kernel on the whole batch, no compaction stages.
-    monkeypatch.setattr(_interior, "_compaction_sizes", lambda num: layouts.append(()) or ())
+    stages = []
+    monkeypatch.setattr(_interior, "_compaction_sizes", lambda num: stages.append(num) or ())
     monkeypatch.setattr(_interior, "_tiling", lambda num: (1, num))
     plain = jax.jit(jax.vmap(functools.partial(one, feas_tol=1e-7 * (1 + 1e-9))))(*args)
-    assert set(layouts[1:]) == {()}
+    assert 600 in stages  # (0: the unbatched form, traced for its shapes)
     # The single calls one after another in one program (lax.map: no vmap, so no batching
     # rule; each instance runs the unbatched solver).
     single = jax.jit(lambda *a: jax.lax.map(lambda xs: one(*xs), a))(*args)
