@@ -141,6 +141,17 @@ def recorded_provenance(result: dict) -> dict:
     return result.get("provenance") or {"machine": result.get("machine")}
 
 
+def lower_and_compile(fn, *args):
+    """`fn.lower(*args).compile()` of a jitted `fn`, timed: (compiled, seconds to trace and
+    lower, seconds to compile)."""
+    t = time.perf_counter()
+    lowered = fn.lower(*args)
+    lower_s = time.perf_counter() - t
+    t = time.perf_counter()
+    compiled = lowered.compile()
+    return compiled, lower_s, time.perf_counter() - t
+
+
 def write_results(
     name: str, payload: dict, table_md: str, out_dir: Path | None = None, note: str = ""
 ) -> Path:

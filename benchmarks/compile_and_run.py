@@ -31,7 +31,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import RESULTS, write_results  # noqa: E402
+from _common import RESULTS, lower_and_compile, write_results  # noqa: E402
 
 PARTS = ("correct", "correct_nopolish", "sample", "sample_nopolish")
 # Batch 1 of the sampler cycles over this many draws (keys), one per call.
@@ -84,12 +84,7 @@ def _one(part: str, batch: int) -> dict:
         arg_sets = [(k,) for k in key_sets]
         args = arg_sets[0]
 
-    t = time.perf_counter()
-    lowered = fn.lower(*args)
-    lower_s = time.perf_counter() - t
-    t = time.perf_counter()
-    compiled = lowered.compile()
-    compile_s = time.perf_counter() - t
+    compiled, lower_s, compile_s = lower_and_compile(fn, *args)
     t = time.perf_counter()
     out = jax.block_until_ready(compiled(*args))
     first_s = time.perf_counter() - t

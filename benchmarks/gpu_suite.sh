@@ -5,11 +5,11 @@
 # own time limit, so one slow step cannot starve the rest, and every script writes its
 # results after each configuration. One process at a time: two processes on one card both
 # preallocate most of its memory (docs/devlog.md).
-#   1. The sampler at batch 1 (16 draws) and 1024/8192 with XLA's default command buffers
+#   1. The sampler at batch 1 (16 draws) and at 8192 with XLA's default command buffers
 #      and with while loops and conditionals in them (CUDA graphs with conditional nodes:
-#      an iteration's launches without the host in between).
-#   2. The sampler at 8192 with and without the last correction's fallbacks.
-#   3. trajectory_arm's program (MJX predictor with link capsules): how long it compiles
+#      an iteration's launches without the host in between); at 8192 with and without the
+#      last correction's fallbacks.
+#   2. trajectory_arm's program (MJX predictor with link capsules): how long it compiles
 #      and one short pool, with whatever time is left.
 set -u
 out=${1:-build/gpu}

@@ -42,7 +42,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
-from _common import RESULTS, write_results  # noqa: E402
+from _common import RESULTS, lower_and_compile, write_results  # noqa: E402
 
 PROGRAMS = (
     "solver",
@@ -142,12 +142,7 @@ def _child(program):
 
     jax.config.update("jax_enable_compilation_cache", False)  # every compile is measured
     fn, args = _build(program)
-    t = time.perf_counter()
-    lowered = fn.lower(*args)
-    lower_s = time.perf_counter() - t
-    t = time.perf_counter()
-    compiled = lowered.compile()
-    compile_s = time.perf_counter() - t
+    compiled, lower_s, compile_s = lower_and_compile(fn, *args)
     jax.block_until_ready(compiled(*args))
     times, start = [], time.perf_counter()
     while len(times) < 10 or time.perf_counter() - start < 2.0:

@@ -487,10 +487,9 @@ def _put_lanes(tree, idx, part):
 # so the answers are those of the plain loop; each stage compiles another copy of the
 # iteration, so a quarter rather than a half: as fast, in half the compile time
 # (docs/solvers.md). Only for batches of at least 4 * _COMPACT_MIN_LANES lanes, and only on
-# the CPU, where an iteration costs in proportion to its lanes: on a GPU an iteration's time
-# is its kernel launches whatever the lanes (one H100: 3.3 ms for 1024 chunks, 4.1 ms for
-# 8192), so the stages saved nothing there and their copies of the iteration multiplied the
-# compile time (the sampler at batch 8192 did not compile in 110 s).
+# the CPU, where an iteration costs in proportion to its lanes: on a GPU an iteration costs
+# its kernel launches whatever the lanes, so the stages would save nothing there and their
+# copies of the iteration only add compile time (the measurements: docs/solvers.md).
 _COMPACT_KEEP = 0.25
 _COMPACT_MIN_LANES = 32
 
