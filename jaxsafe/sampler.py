@@ -267,7 +267,8 @@ def sample(
         A short guidance budget is differentiated through its iterations
         (`diff="unrolled"`); `solver_options["diff"]` applies to the last correction.
         Guidance corrections run without the fallbacks (`polish`), which serve the last,
-        executed one. Static.
+        executed one; at the full budget the two are one solver program, the fallbacks
+        switched on at the last step by a traced flag. Static.
     Returns:
       A `Sample`.
     Raises:
@@ -367,13 +368,19 @@ def _draw(
     # Implicit differentiation is exact only at a converged solution, which a short
     # guidance solve need not reach: its derivative is taken through its few iterations
     # instead (cheap at this budget); `diff` applies to the last step.
+    # With the full budget at every step, guidance and last corrections differ only in
+    # the fallbacks, which then take a traced switch: one solver program in the scan,
+    # not two (the solver is most of the sampler's compile time).
     guide = {"polish": False}
     if guide_iters is not None:
         guide.update(max_iters=int(guide_iters), diff="unrolled")
+    one_program = guide_iters is None and options.get("polish", True) is True
 
     def correction(i, chunk):
         if first == last:
             return solve(chunk)
+        if one_program:
+            return solve(chunk, polish=i == last)
         return jax.lax.cond(i == last, solve, lambda c: solve(c, **guide), chunk)
 
     def step(carry, inputs):

@@ -1,6 +1,7 @@
 """The guided sampler: one compiled scan, exact Euler when unguided, safe when guided."""
 
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -70,6 +71,33 @@ def test_one_top_level_scan_of_length_num_steps(method):
     names = {e.primitive.name for e in eqns}
     assert "while" not in names
     assert not any("callback" in n for n in names)
+
+
+def _count_loops(jaxpr) -> int:
+    """Loops (while, scan) anywhere in the program (inside scans, conds, jits, custom
+    rules)."""
+    n = 0
+    for e in jaxpr.eqns:
+        n += e.primitive.name in ("while", "scan")
+        for sub in jax.extend.core.jaxprs_in_params(e.params):
+            n += _count_loops(sub)
+    return n
+
+
+def test_guidance_and_last_correction_share_one_solver_program():
+    """With the full budget at every step (the interior point's default), the guidance
+    corrections and the last one differ only in the fallbacks, which take a traced switch:
+    "trajectory" then holds the solver once, as the post-hoc method does, rather than once
+    per branch. A short guidance budget is a second program (its own iteration count)."""
+
+    def loops(method, **kw):
+        jaxpr = jax.make_jaxpr(lambda k: _sample(method, k, **kw).actions)(jax.random.key(0))
+        return _count_loops(jaxpr.jaxpr)
+
+    once = loops("posthoc_trajectory")
+    assert once > 0
+    assert loops("trajectory") == once
+    assert loops("trajectory", guide_iters=3) > once
 
 
 def test_no_retrace_on_new_values():

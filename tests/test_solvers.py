@@ -511,6 +511,8 @@ def test_validation_names_the_argument():
         (dict(mode="sideways"), "mode"),
         (dict(action_bound=-1.0), "action_bound"),
         (dict(diff="magic"), "diff"),
+        (dict(polish=jnp.ones(2, bool)), "polish"),
+        (dict(polish="yes"), "polish"),
     ]
     for change, name in cases:
         call = dict(actions=actions, p0=p0, obstacles=obstacles, config=config, predictor=predictor)
@@ -658,13 +660,17 @@ def test_fallbacks_converge_what_the_method_leaves(x64):
     predictor = jaxsafe.SingleIntegrator(**PREDICTOR_ARGS)
     method = jaxsafe.solvers.Interior(max_iters=2)
 
-    def solve(polish, b):
-        def one(a, p, c, r):
+    def solve(polish, b, on=None):
+        def one(a, p, c, r, on):
+            switch = polish if on is None else on
             return jaxsafe.correct(
-                a, p, jaxsafe.Spheres(c, r), config, predictor, method=method, polish=polish
+                a, p, jaxsafe.Spheres(c, r), config, predictor, method=method, polish=switch
             )
 
-        return jax.jit(jax.vmap(one))(b["actions"], b["p0"], b["centers"], b["radii"])
+        axes = (0, 0, 0, 0, None if on is None else 0)
+        return jax.jit(jax.vmap(one, in_axes=axes))(
+            b["actions"], b["p0"], b["centers"], b["radii"], on
+        )
 
     for k in (2, 3):
         b = _batch([i for i in instances if i["radii"].shape[0] == k], jnp.float64)
@@ -680,6 +686,16 @@ def test_fallbacks_converge_what_the_method_leaves(x64):
         np.testing.assert_array_equal(
             np.asarray(polished.delta)[done], np.asarray(bare.delta)[done]
         )
+
+    # The traced switch (the sampler's; one compile, on the last batch): each lane is the
+    # static choice it names, with lanes that need the fallbacks on both sides of it.
+    on = np.arange(b["actions"].shape[0]) % 2 == 0
+    assert np.any(~done & on) and np.any(~done & ~on)
+    switched = solve(None, b, jnp.asarray(on))
+    for field in ("delta", "status", "iterations", "max_violation"):
+        got, want_on, want_off = (np.asarray(getattr(c, field)) for c in (switched, polished, bare))
+        lanes = on.reshape((-1,) + (1,) * (got.ndim - 1))
+        np.testing.assert_array_equal(got, np.where(lanes, want_on, want_off))
 
 
 def test_restore_blends_towards_zero_motion(x64):

@@ -133,17 +133,19 @@ def _measures(prob, predictor, mode, delta, lam):
     return problem.violation(g, delta, lo, hi), problem.kkt(delta, lam, g, jac, lo, hi)
 
 
-def _solve(opts, actions, p0, obstacles, config, predictor, init, bound):
+def _solve(opts, actions, p0, obstacles, config, predictor, init, bound, polish_on):
     # Full-precision matmuls: a GPU's default for float32 (TF32, 10-bit mantissa) leaves
     # errors near 1e-3 relative in the linearisations, far above the KKT tolerances, and the
     # test then fails on instances it passes on the CPU. No effect on CPUs.
     with jax.default_matmul_precision("highest"):
         return _solve_at_full_precision(
-            opts, actions, p0, obstacles, config, predictor, init, bound
+            opts, actions, p0, obstacles, config, predictor, init, bound, polish_on
         )
 
 
-def _solve_at_full_precision(opts, actions, p0, obstacles, config, predictor, init, bound):
+def _solve_at_full_precision(
+    opts, actions, p0, obstacles, config, predictor, init, bound, polish_on
+):
     dtype = actions.dtype
     h = actions.shape[0]
     k = obstacles.centers.shape[0]
@@ -302,13 +304,18 @@ def _solve_at_full_precision(opts, actions, p0, obstacles, config, predictor, in
     def run(z0, *args):
         p = problem.Problem(*args[:-1])
         pred = rebuild(p.predictor_leaves)
-        out = primary(p, pred, z0, args[-1])
+        reg, on = args[-1]
+        out = primary(p, pred, z0, reg)
         if opts.polish and opts.diff != "unrolled":
             ok = (out[3] <= feas_tol) & (out[4] <= tol)
-            out = fallback(~ok, tuple(out), tuple(args[:-1]))
+            out = fallback(~ok & (on > 0), tuple(out), tuple(args[:-1]))
         return out[:2], out[2:]
 
-    args = tuple(prob) + (reg,)
+    # The forward solve's own data after the problem's: SQP's regulariser and the traced
+    # switch of the fallbacks (1: run them where needed; a float, so that the implicit
+    # derivative's cotangents stay plain zeros).
+    on = jnp.ones((), dtype) if polish_on is None else jnp.asarray(polish_on, dtype)
+    args = tuple(prob) + ((reg, jax.lax.stop_gradient(on)),)
     z0 = (delta0, lam0)
     if opts.diff == "implicit":
         # Positional array pytrees only: jaxopt would trace keyword defaults.
@@ -422,7 +429,7 @@ def correct(
     init: Correction | None = None,
     action_bound: Any = None,
     diff: str = "implicit",
-    polish: bool = True,
+    polish: bool | jax.Array = True,
     tol: float | None = None,
     feas_tol: float | None = None,
 ) -> Correction:
@@ -451,7 +458,10 @@ def correct(
       diff: "implicit" (KKT implicit function theorem, reverse mode) or "unrolled".
       polish: run the fallbacks (`jaxsafe.solvers.problem`) on chunks the method leaves
         unconverged: SQP from its answer, then, if still infeasible, the chunk scaled
-        towards zero motion. Only with diff="implicit"; static.
+        towards zero motion. Only with diff="implicit". A Python bool is static (False
+        compiles no fallbacks); a boolean scalar array is traced: the fallbacks are
+        compiled and run only where it is true, so that solves which differ only in it
+        share one program (the sampler's guidance and last corrections).
       tol: KKT tolerance for `converged` (1e-7 float64, 1e-4 float32 by default).
       feas_tol: feasibility tolerance, metres (1e-7 float64, 1e-5 float32 by default).
     Returns:
@@ -465,6 +475,7 @@ def correct(
         problem.check_positive_int("max_iters", max_iters)
         options = dataclasses.replace(options, max_iters=int(max_iters))
     options = options.resolved(action_bound is not None)
+    polish, polish_on = _polish_switch(polish)
     opts = problem.Settings(
         mode=mode,
         method=options,
@@ -489,4 +500,17 @@ def correct(
         predictor,
         init,
         bound,
+        polish_on,
     )
+
+
+def _polish_switch(polish) -> tuple[bool, jax.Array | None]:
+    """(static polish, traced switch or None) for `correct`'s `polish`."""
+    if isinstance(polish, (bool, np.bool_)):
+        return bool(polish), None
+    if not hasattr(polish, "dtype") or jnp.shape(polish) != () or polish.dtype != jnp.bool_:
+        raise ValueError(
+            "polish must be a bool or a boolean scalar array; got "
+            f"{type(polish).__name__} {getattr(polish, 'dtype', '')} {jnp.shape(polish)}"
+        )
+    return True, polish

@@ -368,7 +368,8 @@ def optimality(predictor_def, mode, reg_rel, z, prob_args):
     """KKT conditions on the active set (see the module docstring), with the regulariser
     in the linearisation only: the term -reg (lam - stop_gradient(lam)) is zero in value,
     reg = reg_rel max_i ||J_i||^2 at the solution (the system that is solved). The last of
-    `prob_args` is the forward solver's own regulariser, unused here."""
+    `prob_args` is the forward solve's own data (its regulariser, the fallbacks' switch),
+    unused here."""
     delta, lam = z
     prob = problem_from_args(prob_args[:-1])
     predictor = predictor_def(prob.predictor_leaves)
