@@ -47,7 +47,7 @@ METHODS = ("none", "single_step", "posthoc_trajectory", "trajectory")
 # budget (None): a short budget would have to be differentiated through its iterations
 # (`diff="unrolled"`), which runs it under the plain vmap instead of its batched kernel.
 # docs/solvers.md has the measurements.
-GUIDE_ITERS_BY_METHOD = {"sqp": 3, "auglag": 3, "interior": None}
+GUIDE_ITERS_BY_METHOD = {"sqp": 3, "auglag": 3, "interior": None, "linearized": None}
 # (H, d) without noise to take them from: pi0.5-LIBERO's horizon and LIBERO's action dims.
 _DEFAULT_SHAPE = (10, 7)
 

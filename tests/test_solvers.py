@@ -93,8 +93,9 @@ def test_reference_jacobian_matches_jax(x64):
         dict(method="sqp"),
         dict(method="auglag"),
         dict(method=jaxsafe.solvers.SQP(curvature=False)),
+        dict(method="linearized"),
     ],
-    ids=["sqp", "auglag", "sqp-euclid"],
+    ids=["sqp", "auglag", "sqp-euclid", "linearized"],
 )
 def test_matches_slsqp(x64, options):
     # SLSQP (maxiter 50, ftol 1e-8, the paper's settings) from delta = 0 on fixed instances;
@@ -512,6 +513,7 @@ def test_validation_names_the_argument():
         (dict(action_bound=-1.0), "action_bound"),
         (dict(diff="magic"), "diff"),
         (dict(polish=jnp.ones(2, bool)), "polish"),
+        (dict(method=jaxsafe.solvers.Linearized(inner=jaxsafe.solvers.Interior())), "inner"),
         (dict(polish="yes"), "polish"),
     ]
     for change, name in cases:
@@ -522,7 +524,7 @@ def test_validation_names_the_argument():
             jaxsafe.correct(**call, **options)
 
 
-@pytest.mark.parametrize("method", ["sqp", "auglag", "interior"])
+@pytest.mark.parametrize("method", ["sqp", "auglag", "interior", "linearized"])
 def test_every_solver_follows_the_one_chain_definition(x64, method, monkeypatch):
     # barriers.chain_weights is the chain's one definition. Replace it by a stricter rate,
     # B_j >= (1 - gamma / 2) B_{j-1}: every solver must then solve exactly the problem that
@@ -592,6 +594,14 @@ def test_auto_picks_by_structure():
         assert jaxsafe.solvers.resolve_method("auto", predictor).name == "interior"
     generic = lambda a, p: jaxsafe.SingleIntegrator()(a, p)  # noqa: E731
     assert jaxsafe.solvers.resolve_method("auto", generic).name == "auglag"
+
+    class Costly(_TwoLinkArm):
+        costly = True
+
+    assert jaxsafe.solvers.resolve_method("auto", Costly()).name == "linearized"
+    from jaxsafe.dynamics.mjx import MJXPredictor
+
+    assert jaxsafe.dynamics.protocol.is_costly(MJXPredictor)  # declared by the class
     assert jaxsafe.solvers.resolve_method("sqp", affine[0]).name == "sqp"
     options = jaxsafe.solvers.SQP(max_iters=7)
     assert jaxsafe.solvers.resolve_method(options, generic) is options
@@ -742,7 +752,10 @@ class _TwoLinkArm:
         )
 
 
-@pytest.mark.parametrize(("method", "mode"), [("auglag", "trajectory"), ("sqp", "single_step")])
+@pytest.mark.parametrize(
+    ("method", "mode"),
+    [("auglag", "trajectory"), ("sqp", "single_step"), ("linearized", "trajectory")],
+)
 def test_dense_methods_serve_an_arm_predictor(x64, method, mode):
     # The link, not the end effector, runs into the obstacle (a chunk moving in -x): the
     # whole-arm chain must hold after the correction, inside the action bound.
@@ -830,3 +843,85 @@ def test_chunks_aimed_at_an_obstacle_centre_converge():
     out = jax.jit(jax.vmap(one))(*map(f32, (actions, p0, centres, radii, gamma)))
     status = np.asarray(out.status)
     assert np.all(status == Status.SUCCESS), (np.bincount(status), gamma[status != 0])
+
+
+class _PlanarTwoJointArm:
+    """A nonlinear predictor: a planar arm of two links (0.3, 0.25 m) whose joints turn
+    `rate` rad per action unit per step (a[:, 0], a[:, 1]), its end effector lifted 0.01 m
+    per unit of a[:, 2]; p0 = (q1, q2, z). At 0.05 a 10-step chunk at speed 1 turns a joint
+    by 0.5 rad, more than an arm's joints turn within one chunk."""
+
+    def __init__(self, rate=0.05):
+        self.rate = rate
+
+    def __call__(self, actions, p0):
+        zero = jnp.zeros((1, 3), actions.dtype)
+        steps = jnp.concatenate([zero, jnp.cumsum(actions[:, :3], axis=0)])
+        q = p0[None, :2] + self.rate * steps[:, :2]
+        z = p0[2] + 0.01 * steps[:, 2]
+        x = 0.3 * jnp.cos(q[:, 0]) + 0.25 * jnp.cos(q[:, 0] + q[:, 1])
+        y = 0.3 * jnp.sin(q[:, 0]) + 0.25 * jnp.sin(q[:, 0] + q[:, 1])
+        return jnp.stack([x, y, z], axis=1)
+
+
+def test_linearized_solves_a_nonlinear_predictor_as_slsqp_does(x64):
+    # Random chunks of the planar arm, each aimed through a sphere placed on its own path:
+    # every chunk the sequential linearisation reports SUCCESS is feasible on the true
+    # predictor and within 1.01 x the objective of SLSQP (from zero, on the true problem)
+    # unless it found the other side of the obstacle; it converges where SLSQP does. (Its
+    # rounds converge linearly, at a rate set by the predictor's curvature times the
+    # multipliers: at twice this arm's rate, 16 of 57 chunks needed more than 20 rounds,
+    # and say MAX_ITERS; docs/solvers.md.)
+    from scipy.optimize import minimize
+
+    pred = _PlanarTwoJointArm()
+    config = jaxsafe.SafetyConfig(gamma=0.5, d_safe=0.01)
+    rng = np.random.default_rng(0)
+    n = 16
+    p0 = np.stack([rng.uniform(-0.5, 0.5, n), rng.uniform(0.5, 1.5, n), np.zeros(n)], 1)
+    actions = rng.normal(0.0, 0.7, (n, 10, 7))
+    actions[:, :, 0] += 1.0
+    path = np.asarray(jax.vmap(pred)(jnp.asarray(actions), jnp.asarray(p0)))
+    centers = (path[:, 6] + rng.normal(0.0, 0.01, (n, 3))) * np.asarray([1.0, 1.0, 0.0])
+    radii = np.full((n, 1), 0.02)
+
+    def one(a, p, c, r):
+        return jaxsafe.correct(a, p, jaxsafe.Spheres(c[None], r), config, pred, method="linearized")
+
+    out = jax.jit(jax.vmap(one))(*map(jnp.asarray, (actions, p0, centers, radii)))
+    residuals = jax.jit(
+        lambda x, a, p, c, r: jaxsafe.cbf_residuals(
+            a.at[:, :3].add(x.reshape(10, 3)), p, jaxsafe.Spheres(c[None], r), config, pred
+        ).reshape(-1)
+    )
+    jac = jax.jit(jax.jacfwd(residuals))
+    status = np.asarray(out.status)
+    solved = farther = 0
+    for i in range(n):
+        if status[i] == Status.START_UNSAFE:
+            continue
+        data = tuple(jnp.asarray(v[i]) for v in (actions, p0, centers, radii))
+        ref_x = minimize(
+            lambda x: x @ x,
+            np.zeros(30),
+            jac=lambda x: 2.0 * x,
+            method="SLSQP",
+            constraints=[
+                dict(
+                    type="ineq",
+                    fun=lambda x, data=data: np.asarray(residuals(jnp.asarray(x), *data)),
+                    jac=lambda x, data=data: np.asarray(jac(jnp.asarray(x), *data)),
+                )
+            ],
+            options=dict(maxiter=100, ftol=1e-10),
+        )
+        ref_ok = ref_x.success and np.min(residuals(jnp.asarray(ref_x.x), *data)) >= -1e-7
+        delta = np.asarray(out.delta[i]).reshape(-1)
+        if status[i] == Status.SUCCESS:
+            assert float(np.min(residuals(jnp.asarray(delta), *data))) >= -1e-7
+            if ref_ok:
+                solved += 1
+                farther += int(delta @ delta > 1.01 * (ref_x.x @ ref_x.x) + 1e-12)
+        else:
+            assert not ref_ok, (i, int(status[i]))
+    assert solved >= 8 and farther <= 1

@@ -25,7 +25,7 @@ computation (importing this module changes nothing).
 """
 
 import dataclasses
-from typing import Any, Protocol
+from typing import Any, ClassVar, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -95,6 +95,8 @@ class MJXPredictor:
     A scene builds it (the tabletop: `env.predictor()`, or `MJXPredictor.from_env(env)`).
     """
 
+    # Costly to evaluate: `method="auto"` linearises it once per round (dynamics/protocol.py).
+    costly: ClassVar[bool] = True
     model_arrays: dict
     index: Any
     controller: KinematicArm

@@ -11,6 +11,11 @@ that is an integrator in the chunk's translation, affine step by step and axis b
 (`jaxsafe.solvers.interior`); any other predictor gets a dense method. `SingleIntegrator`
 and the point robot's planar integrator implement it, and so can a user's model.
 
+A predictor that is costly to evaluate against the barriers (an MJX rollout) may declare
+`costly = True`: `method="auto"` then linearises it once per round
+(`jaxsafe.solvers.Linearized`) instead of evaluating and differentiating it at every
+inner step; `MJXPredictor` does.
+
 A predictor may also carry `compiler_options`, a dict of XLA options for the programs it
 runs in: `jaxsafe.correct` and `jaxsafe.sample` compile their own program with them
 (`MJXPredictor` asks for XLA's classic CPU emitters, `jaxsafe.mjx_compiler_options`).
@@ -23,7 +28,7 @@ from typing import Protocol, runtime_checkable
 
 import jax
 
-__all__ = ["AffinePredictor", "compiler_options"]
+__all__ = ["AffinePredictor", "compiler_options", "is_costly"]
 
 
 @runtime_checkable
@@ -43,3 +48,8 @@ class AffinePredictor(Protocol):
 def compiler_options(predictor) -> dict:
     """The XLA options a predictor asks its programs to be compiled with ({} if none)."""
     return dict(getattr(predictor, "compiler_options", None) or {})
+
+
+def is_costly(predictor) -> bool:
+    """Whether a predictor declares itself costly to evaluate (`costly = True`)."""
+    return bool(getattr(predictor, "costly", False))

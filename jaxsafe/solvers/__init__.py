@@ -5,16 +5,19 @@
   sqp        sequential projection (dense; any predictor; the fallbacks' polish)
   auglag     safeguarded augmented Lagrangian (dense; any predictor)
   interior   primal-dual interior point on the banded problem of an `AffinePredictor`
+  linearized sequential linearisation of a costly predictor (an MJX rollout), each
+             round's model solved by a dense method
   api        `correct`: validation, the choice of method ("auto": by the predictor's
              structure), sanitising, implicit differentiation, statuses
 
-Each algorithm has its typed options (`SQP`, `AugLag`, `Interior`), passed as `method=`;
-docs/solvers.md compares them and says why "auto" picks what it picks.
+Each algorithm has its typed options (`SQP`, `AugLag`, `Interior`, `Linearized`), passed
+as `method=`; docs/solvers.md compares them and says why "auto" picks what it picks.
 """
 
 from jaxsafe.solvers.api import DEFAULT_METHOD, METHODS, correct, resolve_method
 from jaxsafe.solvers.auglag import AugLag
 from jaxsafe.solvers.interior import Interior
+from jaxsafe.solvers.linearized import Linearized, LinearizedPredictor
 from jaxsafe.solvers.problem import Correction, Status
 from jaxsafe.solvers.sqp import SQP
 
@@ -25,6 +28,8 @@ __all__ = [
     "SQP",
     "AugLag",
     "Interior",
+    "Linearized",
+    "LinearizedPredictor",
     "resolve_method",
     "METHODS",
     "DEFAULT_METHOD",

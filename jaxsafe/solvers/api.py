@@ -17,19 +17,29 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxsafe import _checks, _jit, barriers, geometry
-from jaxsafe.dynamics.protocol import AffinePredictor, compiler_options
-from jaxsafe.solvers import _implicit, auglag, interior, problem, sqp
+from jaxsafe.dynamics.protocol import AffinePredictor, compiler_options, is_costly
+from jaxsafe.solvers import _implicit, auglag, interior, linearized, problem, sqp
 from jaxsafe.solvers.problem import Correction, Status
 
 __all__ = ["correct", "resolve_method", "METHODS", "DEFAULT_METHOD"]
 
-METHODS = ("auto", "sqp", "auglag", "interior")
+METHODS = ("auto", "sqp", "auglag", "interior", "linearized")
 DEFAULT_METHOD = "auto"
-_OPTIONS = {"sqp": sqp.SQP, "auglag": auglag.AugLag, "interior": interior.Interior}
-_SOLVE = {"sqp": sqp.solve, "auglag": auglag.solve, "interior": interior.solve}
+_OPTIONS = {
+    "sqp": sqp.SQP,
+    "auglag": auglag.AugLag,
+    "interior": interior.Interior,
+    "linearized": linearized.Linearized,
+}
+_SOLVE = {
+    "sqp": sqp.solve,
+    "auglag": auglag.solve,
+    "interior": interior.solve,
+    "linearized": linearized.solve,
+}
 _DIFFS = ("implicit", "unrolled")
-# Predictors without banded structure (MJX rollouts, learned models): docs/solvers.md
-# records the measurements behind the choice.
+# Predictors without banded structure that are cheap to evaluate (learned models, analytic
+# arms): docs/solvers.md records the measurements behind the choice.
 _DENSE_DEFAULT = "auglag"
 # The fallbacks' SQP, warm-started from an unconverged answer and then from zero: the
 # chunks a method leaves unconverged are the hard ones (a farther local optimum, long
@@ -47,10 +57,12 @@ def resolve_method(method, predictor):
     """The options object `correct` runs for `method` and `predictor`.
 
     Args:
-      method: "auto", "sqp", "auglag", "interior", or an options object (`SQP(...)`,
-        `AugLag(...)`, `Interior(...)`) used as given.
+      method: "auto", "sqp", "auglag", "interior", "linearized", or an options object
+        (`SQP(...)`, `AugLag(...)`, `Interior(...)`, `Linearized(...)`) used as given.
       predictor: the predictor; "auto" picks the banded interior point for a
-        `jaxsafe.dynamics.AffinePredictor` and the augmented Lagrangian otherwise.
+        `jaxsafe.dynamics.AffinePredictor`, the sequential linearisation for a predictor
+        that declares itself costly (`costly = True`: `MJXPredictor`), and the augmented
+        Lagrangian otherwise.
     Returns:
       `SQP`, `AugLag` or `Interior` options (defaults not yet resolved for bounds).
     Raises:
@@ -63,12 +75,18 @@ def resolve_method(method, predictor):
                 f"method must be one of {METHODS} or an options object; got {method!r}"
             )
         if method == "auto":
-            method = "interior" if isinstance(predictor, AffinePredictor) else _DENSE_DEFAULT
+            if isinstance(predictor, AffinePredictor):
+                method = "interior"
+            elif is_costly(predictor):
+                method = "linearized"
+            else:
+                method = _DENSE_DEFAULT
         method = _OPTIONS[method]()
     if not isinstance(method, tuple(_OPTIONS.values())):
         raise ValueError(
             "method must be one of "
-            f"{METHODS} or an options object (SQP, AugLag, Interior); got {type(method).__name__}"
+            f"{METHODS} or an options object (SQP, AugLag, Interior, Linearized); got "
+            f"{type(method).__name__}"
         )
     if method.banded and not isinstance(predictor, AffinePredictor):
         raise ValueError(
@@ -202,7 +220,8 @@ def _solve_at_full_precision(
     positions0 = predictor_s(actions_s, p0_s)
     # Row 0 of all the barriers, not the barriers of positions0[:1]: an arm predictor's
     # `ArmTrajectory` is no array to slice.
-    b0 = barriers.barrier_values(positions0, obstacles_s, config_s)[:1]
+    values0 = barriers.barrier_values(positions0, obstacles_s, config_s)
+    b0 = values0[:1]
     start_unsafe = jnp.any(b0 < 0)
     # Barriers per point: K, or (L + 1) K for an arm (the end effector's and each link's).
     k = b0.shape[1]
@@ -213,22 +232,23 @@ def _solve_at_full_precision(
     else:
         delta0 = jnp.clip(_sanitize(init.delta).astype(dtype), lo, hi)
     banded = opts.method.banded
-    # The banded method starts itself (zero multipliers ask for its cold start) and needs
-    # no regulariser; the dense ones get one linearisation at the start, which serves the
-    # safety test, the cold multipliers and SQP's regulariser.
+    # The banded method and the sequential linearisation start themselves (zero
+    # multipliers ask for their cold start) and need no regulariser; SQP and the augmented
+    # Lagrangian get one linearisation at the start, for their cold multipliers and SQP's
+    # regulariser.
     reg = jnp.zeros((), dtype)
-    if not banded:
+    dense_start = opts.method.dense_start
+    if dense_start:
         g_start, jac0 = problem.linearize(prob, predictor_s, opts.mode, delta0)
         reg = _regulariser(jac0, reg_rel)
     if init is not None:
         lam0 = jnp.maximum(_sanitize(init.multipliers).astype(dtype).reshape(-1), 0.0)
-    elif banded:
-        lam0 = jnp.zeros((hc * k,), dtype)
-    else:
+    elif dense_start:
         lam0 = problem.cold_multipliers(g_start, jac0, delta0)
-    # A cold dense start has g(0) already (delta0 = 0 whenever the chunk is inside the box).
-    cold_dense = init is None and not banded
-    g_zero = g_start if cold_dense else problem.residuals(prob, predictor_s, opts.mode, zeros)
+    else:
+        lam0 = jnp.zeros((hc * k,), dtype)
+    # g(0), the safety test, from the rollout above (the chunk as given is a + 0).
+    g_zero = barriers.residuals_from_barriers(values0, config_s.gamma, opts.mode).reshape(-1)
     safe0 = (jnp.min(g_zero) >= 0) & in_box
 
     solver = _SOLVE[opts.method.name]
@@ -254,18 +274,23 @@ def _solve_at_full_precision(
 
     def primary(p, pred, z0, reg):
         out = solver(p, pred, opts, z0[0], z0[1], tol, feas_tol, reg)
-        if banded:
+        if opts.method.measures_itself:
             return out
         return out + _measures(p, pred, opts.mode, out[0], out[1])
 
+    # A method that runs its fallbacks on its own model gets only the last one here.
+    on_model = getattr(opts.method, "model_fallbacks", False)
+
     def polish(current, prob_args):
         """For the banded method, its Gauss-Newton variant from the unconverged answer;
-        then SQP from that answer, then SQP from a cold start; then, if still infeasible,
-        `restore`."""
+        then SQP from that answer, then SQP from a cold start (not for a method whose
+        fallbacks ran on its model); then, if still infeasible, `restore`."""
         p = problem.Problem(*prob_args)
         pred = rebuild(p.predictor_leaves)
         if banded:
             current = keep_better(current, gauss_newton(p, pred, current))
+        if on_model:
+            return restored(p, pred, current)
         delta, lam, iters, viol, kkt = current
         lo_p, hi_p = problem.box(p)
         warm = (delta, lam)
@@ -288,9 +313,14 @@ def _solve_at_full_precision(
             i, state = carry
             return (i < 2) & ~((state[3] <= feas_tol) & (state[4] <= tol))
 
-        _, (delta, lam, iters, viol, kkt) = jax.lax.while_loop(
+        _, current = jax.lax.while_loop(
             unconverged, lambda c: (c[0] + 1, attempt(c[0], c[1])), (0, current)
         )
+        return restored(p, pred, current)
+
+    def restored(p, pred, current):
+        """`restore` where the answer is still infeasible."""
+        delta, lam, iters, viol, kkt = current
         d3, found = problem.restore(p, pred, opts.mode, delta, feas_tol)
         use = found & (viol > feas_tol)
         zero_lam = jnp.zeros_like(lam)
@@ -447,10 +477,11 @@ def correct(
       predictor: `(actions (H, d), p0) -> (H+1, 3)` positions, metres, differentiable by jax.
       mode: "trajectory" (paper) or "single_step". Static.
       method: "auto" (default: the banded interior point for a
-        `jaxsafe.dynamics.AffinePredictor`, such as `SingleIntegrator`; the augmented
-        Lagrangian otherwise), "sqp", "auglag", "interior", or an options object
-        (`jaxsafe.solvers.SQP(...)`, `AugLag(...)`, `Interior(...)`). Static. See
-        docs/solvers.md for how they compare.
+        `jaxsafe.dynamics.AffinePredictor`, such as `SingleIntegrator`; the sequential
+        linearisation for a costly one, such as `MJXPredictor`; the augmented
+        Lagrangian otherwise), "sqp", "auglag", "interior", "linearized", or an options
+        object (`jaxsafe.solvers.SQP(...)`, `AugLag(...)`, `Interior(...)`,
+        `Linearized(...)`). Static. See docs/solvers.md for how they compare.
       max_iters: the method's iteration budget (static), overriding its options' default.
       init: a previous `Correction` (delta and multipliers) to warm-start from, e.g. the
         previous Euler step's. Same H, K and mode.

@@ -32,6 +32,8 @@ class AugLag:
 
     name: ClassVar[str] = "auglag"
     banded: ClassVar[bool] = False
+    dense_start: ClassVar[bool] = True
+    measures_itself: ClassVar[bool] = False
     max_iters: int = 12
     inner_iters: int = 3
 

@@ -97,6 +97,8 @@ class Interior:
 
     name: ClassVar[str] = "interior"
     banded: ClassVar[bool] = True
+    dense_start: ClassVar[bool] = False
+    measures_itself: ClassVar[bool] = True
     max_iters: int = 30
     curvature: bool = True
 

@@ -316,6 +316,10 @@ def iterate(step, state, opts, max_live=0):
     whose finished steps are a `cond` (skipped unbatched; under vmap a select that freezes
     the finished lanes), which gives the same iterates.
 
+    A state's `measured` field, if it has one, takes the step's value wherever the lane
+    ran, passed or not: what the step measured at the state it tested (the sequential
+    linearisation's answer and its measures).
+
     A state may also hold several problems itself (`jaxsafe._interior`'s lanes): `done`,
     `iterations`, `k` and `ok` then have the lanes' shape, trailing in every other leaf, and
     the loop runs until every lane has stopped, freezing the others, or (forward and
@@ -332,6 +336,12 @@ def iterate(step, state, opts, max_live=0):
         passed = ok & running
         moved = running & ~ok
         kept = jax.tree_util.tree_map(lambda new, old: jnp.where(moved, new, old), proposal, s)
+        if "measured" in s._fields:
+            kept = kept._replace(
+                measured=jax.tree_util.tree_map(
+                    lambda new, old: jnp.where(running, new, old), proposal.measured, s.measured
+                )
+            )
         return kept._replace(
             iterations=jnp.where(passed, s.k, s.iterations),
             done=s.done | passed,

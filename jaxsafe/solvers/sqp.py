@@ -42,6 +42,8 @@ class SQP:
 
     name: ClassVar[str] = "sqp"
     banded: ClassVar[bool] = False
+    dense_start: ClassVar[bool] = True
+    measures_itself: ClassVar[bool] = False
     max_iters: int = 30
     qp_iters: tuple[int, int] | None = None
     curvature: bool = True
