@@ -665,26 +665,25 @@ def test_fallbacks_converge_what_the_method_leaves(x64):
     # fallbacks (SQP from its answer, then the zero-motion blend) must turn every one of
     # them into a converged or at least feasible answer, batched as single, and never
     # INFEASIBLE: every instance starts outside all margins, so zero motion is feasible.
+    # One program per K with the fallbacks' traced switch (the sampler's): all off, all
+    # on, and every other lane, which must give each lane the answer its switch names.
     instances = _same_k(8, 2) + _same_k(8, 3)
     config = jaxsafe.SafetyConfig(semi_axes=jnp.asarray(ref.SEMI_AXES))
     predictor = jaxsafe.SingleIntegrator(**PREDICTOR_ARGS)
     method = jaxsafe.solvers.Interior(max_iters=2)
 
-    def solve(polish, b, on=None):
-        def one(a, p, c, r, on):
-            switch = polish if on is None else on
-            return jaxsafe.correct(
-                a, p, jaxsafe.Spheres(c, r), config, predictor, method=method, polish=switch
-            )
-
-        axes = (0, 0, 0, 0, None if on is None else 0)
-        return jax.jit(jax.vmap(one, in_axes=axes))(
-            b["actions"], b["p0"], b["centers"], b["radii"], on
+    @jax.jit
+    @jax.vmap
+    def solve(a, p, c, r, on):
+        return jaxsafe.correct(
+            a, p, jaxsafe.Spheres(c, r), config, predictor, method=method, polish=on
         )
 
     for k in (2, 3):
         b = _batch([i for i in instances if i["radii"].shape[0] == k], jnp.float64)
-        bare, polished = solve(False, b), solve(True, b)
+        n = b["actions"].shape[0]
+        args = (b["actions"], b["p0"], b["centers"], b["radii"])
+        bare, polished = solve(*args, jnp.zeros(n, bool)), solve(*args, jnp.ones(n, bool))
         bare_status = np.asarray(bare.status)
         assert np.sum(bare_status != Status.SUCCESS) >= 3  # the budget does leave work
         status = np.asarray(polished.status)
@@ -696,16 +695,15 @@ def test_fallbacks_converge_what_the_method_leaves(x64):
         np.testing.assert_array_equal(
             np.asarray(polished.delta)[done], np.asarray(bare.delta)[done]
         )
-
-    # The traced switch (the sampler's; one compile, on the last batch): each lane is the
-    # static choice it names, with lanes that need the fallbacks on both sides of it.
-    on = np.arange(b["actions"].shape[0]) % 2 == 0
-    assert np.any(~done & on) and np.any(~done & ~on)
-    switched = solve(None, b, jnp.asarray(on))
-    for field in ("delta", "status", "iterations", "max_violation"):
-        got, want_on, want_off = (np.asarray(getattr(c, field)) for c in (switched, polished, bare))
-        lanes = on.reshape((-1,) + (1,) * (got.ndim - 1))
-        np.testing.assert_array_equal(got, np.where(lanes, want_on, want_off))
+        on = np.arange(n) % 2 == 0
+        assert np.any(~done & on) and np.any(~done & ~on)
+        switched = solve(*args, jnp.asarray(on))
+        for field in ("delta", "status", "iterations", "max_violation"):
+            got, want_on, want_off = (
+                np.asarray(getattr(c, field)) for c in (switched, polished, bare)
+            )
+            lanes = on.reshape((-1,) + (1,) * (got.ndim - 1))
+            np.testing.assert_array_equal(got, np.where(lanes, want_on, want_off))
 
 
 def test_restore_blends_towards_zero_motion(x64):

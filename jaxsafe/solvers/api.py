@@ -35,7 +35,8 @@ _SOLVE = {
     "sqp": sqp.solve,
     "auglag": auglag.solve,
     "interior": interior.solve,
-    "linearized": linearized.solve,
+    # Its rounds solve their model with `correct` itself (defined below).
+    "linearized": linearized.solver(lambda *args, **kwargs: correct(*args, **kwargs)),
 }
 _DIFFS = ("implicit", "unrolled")
 # Predictors without banded structure that are cheap to evaluate (learned models, analytic

@@ -24,6 +24,7 @@ runs. docs/solvers.md has the measurements.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, ClassVar, NamedTuple
 
 import jax
@@ -32,7 +33,7 @@ import jax.numpy as jnp
 from jaxsafe import barriers
 from jaxsafe.solvers import auglag, problem
 
-__all__ = ["Linearized", "LinearizedPredictor", "solve"]
+__all__ = ["Linearized", "LinearizedPredictor", "solver"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -127,7 +128,13 @@ class _State(NamedTuple):
     k: jax.Array
 
 
-def solve(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg):
+def solver(correct):
+    """The method's `solve`, whose rounds solve their model with `correct` (the api's entry
+    point, given by the api: this module does not import it)."""
+    return functools.partial(solve, correct)
+
+
+def solve(correct, prob, predictor, opts, delta0, lam0, tol, feas_tol, reg):
     """Rounds of (linearise at a + delta, test, solve on the model, step); -> (delta, lam,
     linearisations, violation, KKT residual) at the last point linearised, which is the
     answer: `opts.max_iters` linearisations, the last of which only measures. The step to
@@ -135,8 +142,6 @@ def solve(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg):
     1/2 ||x||^2 + mu sum(g^-), as SQP's, except where the full step is feasible: a full
     step may cycle where the predictor bends within the correction.
     """
-    from jaxsafe.solvers import api  # the inner solves are full `correct` calls
-
     del reg
     hc = delta0.shape[0] if opts.mode == "trajectory" else 1
     k = lam0.shape[0] // hc
@@ -167,7 +172,7 @@ def solve(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg):
             multipliers=state.lam.reshape(hc, k),
             kkt_residual=zero,
         )
-        inner = api.correct(
+        inner = correct(
             prob.actions,
             prob.p0,
             prob.obstacles,
