@@ -1,0 +1,154 @@
+"""The MJX arm's correction by method: compile time, run time and answers.
+
+One process per method (`--methods`, default the augmented Lagrangian and the sequential
+linearisation, each with its fallbacks), run side by side, so that their times compare
+with each other. Each compiles `jax.jit(jax.vmap(jaxsafe.correct))` with the tabletop's
+MJX predictor with link capsules (spatial_1 level II, its first `--batch` seeded reset
+states, float32, action bound 1, gamma 0.9, d_safe 0.01 m, the benchmark's semi-axes) on
+chunks aimed, at 0.6-1.0 units per step, at a sphere (radius 0.02-0.05 m) standing 0.16 m
+plus its radius ahead of the end effector, and times the lowering, the compilation and
+one call after a warm-up. The table lists each chunk's status, iterations (rounds for the
+linearisation) and objective ||delta||^2.
+
+    python benchmarks/arm_correct.py                    # ~10 min on 2 cores
+    python benchmarks/arm_correct.py --methods linearized --batch 4
+
+Writes benchmarks/results/arm_correct_<backend>.{json,md}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _common import RESULTS, write_results  # noqa: E402
+
+METHODS = ("auglag", "linearized")
+
+
+def _one(method: str, batch: int) -> dict:
+    import jaxsafe
+
+    jaxsafe.configure_cpu()
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import jaxsafe.scenes as scenes
+    from jaxsafe.dynamics.mjx import MJXPredictor
+
+    env = scenes.make("spatial_1_level_II")
+    state = jax.tree.map(lambda *x: jnp.stack(x), *[env.reset(i) for i in range(batch)])
+    predictor = MJXPredictor.from_env(env, links=True)
+    config = jaxsafe.SafetyConfig(d_safe=0.01, gamma=0.9, semi_axes=jnp.asarray([0.06, 0.12, 0.11]))
+    rng = np.random.default_rng(0)
+    ee0 = np.asarray(jax.vmap(lambda s: predictor(jnp.zeros((10, 7)), s).ee[0])(state))
+    toward = np.asarray(jax.vmap(env.obstacle_spheres)(state).centers)[:, 0] - ee0
+    toward /= np.linalg.norm(toward, axis=1, keepdims=True)
+    actions = np.zeros((batch, 10, 7), np.float32)
+    speed = rng.uniform(0.6, 1.0, (batch, 1, 1))
+    actions[:, :, :3] = toward[:, None, :] * speed + rng.normal(0, 0.1, (batch, 10, 3))
+    actions[:, :, 6] = -1.0  # gripper open
+    radii = rng.uniform(0.02, 0.05, (batch, 1))
+    centers = ee0 + toward * (0.16 + radii) + rng.normal(0, 0.03, (batch, 3))
+    obstacles = jax.vmap(jaxsafe.Spheres)(
+        jnp.asarray(centers, jnp.float32)[:, None], jnp.asarray(radii, jnp.float32)
+    )
+
+    def one(a, s, o):
+        return jaxsafe.correct(a, s, o, config, predictor, method=method, action_bound=1.0)
+
+    fn = jax.jit(jax.vmap(one), compiler_options=jaxsafe.mjx_compiler_options())
+    args = (jnp.asarray(actions), state, obstacles)
+    t = time.perf_counter()
+    lowered = fn.lower(*args)
+    lower_s = time.perf_counter() - t
+    t = time.perf_counter()
+    compiled = lowered.compile()
+    compile_s = time.perf_counter() - t
+    jax.block_until_ready(compiled(*args))
+    t = time.perf_counter()
+    out = jax.block_until_ready(compiled(*args))
+    run_s = time.perf_counter() - t
+    return {
+        "method": method,
+        "batch": batch,
+        "lower_seconds": lower_s,
+        "compile_seconds": compile_s,
+        "run_seconds": run_s,
+        "status": [jaxsafe.Status(int(v)).name for v in np.asarray(out.status)],
+        "iterations": np.asarray(out.iterations).tolist(),
+        "objective": np.sum(np.asarray(out.delta, np.float64) ** 2, axis=(1, 2)).tolist(),
+        "max_violation": np.asarray(out.max_violation).tolist(),
+    }
+
+
+def _markdown(rows) -> str:
+    lines = [
+        "| method | trace + lower s | compile s | run s "
+        "| per chunk: status, iterations, objective |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for r in rows:
+        if "error" in r:
+            lines.append(f"| {r['method']} | {r['error']} | | | |")
+            continue
+        chunks = "; ".join(
+            f"{s} {i} {o:.4f}"
+            for s, i, o in zip(r["status"], r["iterations"], r["objective"], strict=True)
+        )
+        lines.append(
+            f"| {r['method']} | {r['lower_seconds']:.0f} | {r['compile_seconds']:.0f} | "
+            f"{r['run_seconds']:.2f} | {chunks} |"
+        )
+    return "# The MJX arm's correction by method\n\n" + "\n".join(lines)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--methods", nargs="+", default=list(METHODS))
+    parser.add_argument("--batch", type=int, default=8, help="chunks (vmapped)")
+    parser.add_argument("--timeout", type=float, default=1800.0, help="seconds per method")
+    parser.add_argument("--out", type=Path, default=RESULTS)
+    parser.add_argument("--note", default="", help="what the record cannot see")
+    parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.child:
+        print(json.dumps(_one(args.child, args.batch)), flush=True)
+        return
+    procs = {
+        m: subprocess.Popen(
+            [sys.executable, __file__, "--child", m, "--batch", str(args.batch)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+            text=True,
+        )
+        for m in args.methods
+    }
+    rows = []
+    for m, proc in procs.items():
+        try:
+            stdout, _ = proc.communicate(timeout=args.timeout)
+            lines = [x for x in stdout.splitlines() if x.startswith("{")]
+            rows.append(json.loads(lines[-1]) if lines else {"method": m, "error": "failed"})
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            rows.append({"method": m, "error": f"over {args.timeout:.0f} s"})
+        print(json.dumps(rows[-1]), flush=True)
+    import jax
+
+    table = _markdown(rows)
+    write_results(
+        f"arm_correct_{jax.default_backend()}", {"rows": rows}, table, args.out, note=args.note
+    )
+    print(table)
+
+
+if __name__ == "__main__":
+    main()
