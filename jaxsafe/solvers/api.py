@@ -65,7 +65,8 @@ def resolve_method(method, predictor):
         that declares itself costly (`costly = True`: `MJXPredictor`), and the augmented
         Lagrangian otherwise.
     Returns:
-      `SQP`, `AugLag` or `Interior` options (defaults not yet resolved for bounds).
+      `SQP`, `AugLag`, `Interior` or `Linearized` options (defaults not yet resolved for
+      bounds).
     Raises:
       ValueError: for an unknown method, or the interior point with a predictor that does
         not declare the structure it needs.
@@ -280,7 +281,7 @@ def _solve_at_full_precision(
         return out + _measures(p, pred, opts.mode, out[0], out[1])
 
     # A method that runs its fallbacks on its own model gets only the last one here.
-    on_model = getattr(opts.method, "model_fallbacks", False)
+    on_model = opts.method.model_fallbacks
 
     def polish(current, prob_args):
         """For the banded method, its Gauss-Newton variant from the unconverged answer;

@@ -34,6 +34,7 @@ class AugLag:
     banded: ClassVar[bool] = False
     dense_start: ClassVar[bool] = True
     measures_itself: ClassVar[bool] = False
+    model_fallbacks: ClassVar[bool] = False
     max_iters: int = 12
     inner_iters: int = 3
 

@@ -99,6 +99,7 @@ class Interior:
     banded: ClassVar[bool] = True
     dense_start: ClassVar[bool] = False
     measures_itself: ClassVar[bool] = True
+    model_fallbacks: ClassVar[bool] = False
     max_iters: int = 30
     curvature: bool = True
 

@@ -190,17 +190,20 @@ def solve(correct, prob, predictor, opts, delta0, lam0, tol, feas_tol, reg):
         p = inner.delta - delta
         mu = jnp.maximum(state.mu, 2.0 * jnp.max(lam, initial=0.0))
         slope = jnp.sum(delta * p) - mu * jnp.sum(jnp.maximum(-g, 0.0))
-        # The current answer, the full step and the backtracked ones, on the predictor.
-        trials = jnp.concatenate([delta[None], delta[None] + alphas[:, None, None] * p[None]])
+        # The full step and the backtracked ones on the predictor; at the current answer
+        # g is the predictor's already (the model is exact there).
+        trials = delta[None] + alphas[:, None, None] * p[None]
         g_trials = jax.vmap(lambda x: problem.residuals(prob, predictor, opts.mode, x))(trials)
-        merits = 0.5 * jnp.sum(trials * trials, axis=(1, 2)) + mu * jnp.sum(
-            jnp.maximum(-g_trials, 0.0), axis=1
+        points = jnp.concatenate([delta[None], trials])
+        gs = jnp.concatenate([g[None], g_trials])
+        merits = 0.5 * jnp.sum(points * points, axis=(1, 2)) + mu * jnp.sum(
+            jnp.maximum(-gs, 0.0), axis=1
         )
         # The full step wherever it is feasible (to the tolerance): near the answer a full
         # step may raise the l1 merit by the constraints' curvature (the Maratos effect)
         # and the Armijo test would stall the steps that converge fast; a step that
         # overshoots into an obstacle is still cut back.
-        full = problem.violation(g_trials[1], trials[1], lo, hi) <= feas_tol
+        full = problem.violation(g_trials[0], trials[0], lo, hi) <= feas_tol
         alpha = jnp.where(full, 1.0, alphas[problem.merit_search(merits, slope)])
         new = delta + alpha * p
         finite = jnp.all(jnp.isfinite(new)) & jnp.all(jnp.isfinite(lam))

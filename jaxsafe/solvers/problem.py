@@ -14,18 +14,17 @@ Notation (single chunk; batch with `jax.vmap`):
 
 Problem:   min 1/2 ||delta||^2   s.t.  g(delta) >= 0,  lo <= delta <= hi.
 
-This module holds what the algorithms (`sqp`, `auglag`, `interior`, `linearized`) have
-in common: the
-problem's data (`Problem`) and static settings (`Settings`), its linearisation, the box,
-the convergence test (`kkt`, `violation`), the early-stopping loop every algorithm's step
-runs in (`iterate`), the statuses, the fallbacks for chunks an algorithm leaves unconverged
-(`polish`, `restore`), and the optimality conditions that implicit differentiation uses.
-An algorithm's options class declares what `correct` does around it: `banded` (the
-integrator's structure; its Gauss-Newton fallback), `dense_start` (one dense
-linearisation at the start, for cold multipliers and SQP's regulariser),
-`measures_itself` (it returns the violation and KKT residual of its answer), and, for the
-sequential linearisation, `model_fallbacks` (its fallbacks ran on its model: on the true
-predictor only `restore`).
+This module holds what the algorithms (`sqp`, `auglag`, `interior`, `linearized`) have in
+common: the problem's data (`Problem`) and static settings (`Settings`), its
+linearisation, the box, the convergence test (`kkt`, `violation`), the early-stopping loop
+every algorithm's step runs in (`iterate`), the statuses, the fallbacks for chunks an
+algorithm leaves unconverged (`polish`, `restore`), and the optimality conditions that
+implicit differentiation uses. An algorithm's options class declares what `correct` does
+around it: `banded` (the integrator's structure; its Gauss-Newton fallback),
+`dense_start` (one dense linearisation at the start, for cold multipliers and SQP's
+regulariser), `measures_itself` (it returns the violation and KKT residual of its answer)
+and `model_fallbacks` (its fallbacks ran on its own model: on the true predictor only
+`restore`; the sequential linearisation).
 
 Status codes (`Status`, one per chunk; diffrax-RESULTS style, the worst that applies; each
 code's `message` says what happened and what to do).

@@ -44,6 +44,7 @@ class SQP:
     banded: ClassVar[bool] = False
     dense_start: ClassVar[bool] = True
     measures_itself: ClassVar[bool] = False
+    model_fallbacks: ClassVar[bool] = False
     max_iters: int = 30
     qp_iters: tuple[int, int] | None = None
     curvature: bool = True
