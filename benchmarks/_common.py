@@ -171,3 +171,24 @@ def write_results(
     md = head + provenance_header(prov) + "\n\n" + body.strip() + "\n"
     (out / f"{name}.md").write_text(md)
     return out / f"{name}.json"
+
+
+_T0 = time.perf_counter()
+
+
+def stage(what: str) -> None:
+    """A progress line from the child, so that a configuration stopped at its limit still
+    says how far it got (the parent reads these from the partial output)."""
+    print(
+        json.dumps({"stage": what, "at_seconds": round(time.perf_counter() - _T0, 1)}), flush=True
+    )
+
+
+def reached(stdout) -> str:
+    """The last stage a child reported, e.g. "lowered in 12.3 s at 20.1 s"."""
+    if isinstance(stdout, bytes):
+        stdout = stdout.decode(errors="replace")
+    stages = [json.loads(x) for x in (stdout or "").splitlines() if x.startswith('{"stage"')]
+    if not stages:
+        return "before its imports finished"
+    return f"last: {stages[-1]['stage']} at {stages[-1]['at_seconds']} s"

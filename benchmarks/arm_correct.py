@@ -7,8 +7,9 @@ MJX predictor with link capsules (spatial_1 level II, its first `--batch` seeded
 states, float32, action bound 1, gamma 0.9, d_safe 0.01 m, the benchmark's semi-axes) on
 chunks aimed, at 0.6-1.0 units per step, at a sphere (radius 0.02-0.05 m) standing 0.16 m
 plus its radius ahead of the end effector, and times the lowering, the compilation and
-one call after a warm-up. The table lists each chunk's status, iterations (rounds for the
-linearisation) and objective ||delta||^2.
+`--repeats` calls after a warm-up (the median is the run time). The table lists each
+chunk's status, iterations (rounds for the linearisation) and objective ||delta||^2 (for
+more than 8 chunks: the statuses counted and the iterations' median and largest).
 
     python benchmarks/arm_correct.py                    # ~10 min on 2 cores
     python benchmarks/arm_correct.py --methods linearized --batch 4
@@ -25,14 +26,16 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import RESULTS, write_results  # noqa: E402
+from _common import RESULTS, reached, stage, write_results  # noqa: E402
 
 METHODS = ("auglag", "linearized")
 
 
-def _one(method: str, batch: int) -> dict:
+def _one(method: str, batch: int, repeats: int = 1) -> dict:
     import jaxsafe
 
     jaxsafe.configure_cpu()
@@ -66,22 +69,32 @@ def _one(method: str, batch: int) -> dict:
 
     fn = jax.jit(jax.vmap(one), compiler_options=jaxsafe.mjx_compiler_options())
     args = (jnp.asarray(actions), state, obstacles)
+    stage("inputs ready")
     t = time.perf_counter()
     lowered = fn.lower(*args)
     lower_s = time.perf_counter() - t
+    stage(f"lowered in {lower_s:.1f} s")
     t = time.perf_counter()
     compiled = lowered.compile()
     compile_s = time.perf_counter() - t
-    jax.block_until_ready(compiled(*args))
+    stage(f"compiled in {compile_s:.1f} s")
     t = time.perf_counter()
-    out = jax.block_until_ready(compiled(*args))
-    run_s = time.perf_counter() - t
+    jax.block_until_ready(compiled(*args))
+    stage(f"first call in {time.perf_counter() - t:.2f} s")
+    calls = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = jax.block_until_ready(compiled(*args))
+        calls.append(time.perf_counter() - t)
+    run_s = float(np.median(calls))
     return {
         "method": method,
         "batch": batch,
         "lower_seconds": lower_s,
         "compile_seconds": compile_s,
         "run_seconds": run_s,
+        "run_seconds_each": calls,
+        "backend": jax.default_backend(),
         "status": [jaxsafe.Status(int(v)).name for v in np.asarray(out.status)],
         "iterations": np.asarray(out.iterations).tolist(),
         "objective": np.sum(np.asarray(out.delta, np.float64) ** 2, axis=(1, 2)).tolist(),
@@ -91,21 +104,28 @@ def _one(method: str, batch: int) -> dict:
 
 def _markdown(rows) -> str:
     lines = [
-        "| method | trace + lower s | compile s | run s "
+        "| method | batch | trace + lower s | compile s | run s "
         "| per chunk: status, iterations, objective |",
-        "| --- | --- | --- | --- | --- |",
+        "| --- | --- | --- | --- | --- | --- |",
     ]
     for r in rows:
         if "error" in r:
-            lines.append(f"| {r['method']} | {r['error']} | | | |")
+            lines.append(f"| {r['method']} | | {r['error']} | | | |")
             continue
-        chunks = "; ".join(
-            f"{s} {i} {o:.4f}"
-            for s, i, o in zip(r["status"], r["iterations"], r["objective"], strict=True)
-        )
+        if len(r["status"]) <= 8:
+            chunks = "; ".join(
+                f"{s} {i} {o:.4f}"
+                for s, i, o in zip(r["status"], r["iterations"], r["objective"], strict=True)
+            )
+        else:  # a summary: statuses counted, iterations' median and largest
+            names, counts = np.unique(r["status"], return_counts=True)
+            its = np.asarray(r["iterations"])
+            chunks = ", ".join(f"{n} {c}" for n, c in zip(names, counts, strict=True)) + (
+                f"; iterations median {np.median(its):.0f}, max {its.max()}"
+            )
         lines.append(
-            f"| {r['method']} | {r['lower_seconds']:.0f} | {r['compile_seconds']:.0f} | "
-            f"{r['run_seconds']:.2f} | {chunks} |"
+            f"| {r['method']} | {r['batch']} | {r['lower_seconds']:.0f} "
+            f"| {r['compile_seconds']:.0f} | {r['run_seconds']:.2f} | {chunks} |"
         )
     return "# The MJX arm's correction by method\n\n" + "\n".join(lines)
 
@@ -114,17 +134,21 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--methods", nargs="+", default=list(METHODS))
     parser.add_argument("--batch", type=int, default=8, help="chunks (vmapped)")
+    parser.add_argument(
+        "--repeats", type=int, default=1, help="timed calls after the warm-up (median kept)"
+    )
     parser.add_argument("--timeout", type=float, default=1800.0, help="seconds per method")
     parser.add_argument("--out", type=Path, default=RESULTS)
     parser.add_argument("--note", default="", help="what the record cannot see")
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child:
-        print(json.dumps(_one(args.child, args.batch)), flush=True)
+        print(json.dumps(_one(args.child, args.batch, args.repeats)), flush=True)
         return
     procs = {
         m: subprocess.Popen(
-            [sys.executable, __file__, "--child", m, "--batch", str(args.batch)],
+            [sys.executable, __file__, "--child", m, "--batch", str(args.batch)]
+            + ["--repeats", str(args.repeats)],
             stdout=subprocess.PIPE,
             stderr=subprocess.DEVNULL,
             text=True,
@@ -139,7 +163,9 @@ def main(argv=None) -> None:
             rows.append(json.loads(lines[-1]) if lines else {"method": m, "error": "failed"})
         except subprocess.TimeoutExpired:
             proc.kill()
-            rows.append({"method": m, "error": f"over {args.timeout:.0f} s"})
+            partial, _ = proc.communicate()
+            last = reached(partial)
+            rows.append({"method": m, "error": f"over {args.timeout:.0f} s ({last})"})
         print(json.dumps(rows[-1]), flush=True)
     import jax
 

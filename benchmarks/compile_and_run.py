@@ -31,38 +31,17 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import RESULTS, write_results  # noqa: E402
+from _common import RESULTS, reached, stage, write_results  # noqa: E402
 
 PARTS = ("correct", "correct_nopolish", "sample", "sample_nopolish")
 # Batch 1 of the sampler cycles over this many draws (keys), one per call.
 SINGLE_DRAWS = 16
 
 
-_T0 = time.perf_counter()
-
-
-def _stage(what: str) -> None:
-    """A progress line from the child, so that a configuration stopped at its limit still
-    says how far it got (the parent reads these from the partial output)."""
-    print(
-        json.dumps({"stage": what, "at_seconds": round(time.perf_counter() - _T0, 1)}), flush=True
-    )
-
-
 def _timed(fn, *args):
     t = time.perf_counter()
     out = fn(*args)
     return out, time.perf_counter() - t
-
-
-def _reached(stdout) -> str:
-    """The last stage a child reported, e.g. "lowered in 12.3 s at 20.1 s"."""
-    if isinstance(stdout, bytes):
-        stdout = stdout.decode(errors="replace")
-    stages = [json.loads(x) for x in (stdout or "").splitlines() if x.startswith('{"stage"')]
-    if not stages:
-        return "before its imports finished"
-    return f"last: {stages[-1]['stage']} at {stages[-1]['at_seconds']} s"
 
 
 def _one(part: str, batch: int) -> dict:
@@ -111,11 +90,11 @@ def _one(part: str, batch: int) -> dict:
         arg_sets = [(k,) for k in key_sets]
         args = arg_sets[0]
 
-    _stage("traced inputs ready")
+    stage("traced inputs ready")
     lowered, lower_s = _timed(fn.lower, *args)
-    _stage(f"lowered in {lower_s:.1f} s")
+    stage(f"lowered in {lower_s:.1f} s")
     compiled, compile_s = _timed(lowered.compile)
-    _stage(f"compiled in {compile_s:.1f} s")
+    stage(f"compiled in {compile_s:.1f} s")
     t = time.perf_counter()
     out = jax.block_until_ready(compiled(*args))
     first_s = time.perf_counter() - t
@@ -222,8 +201,8 @@ def main(argv=None) -> None:
                 tail = proc.stderr.strip().splitlines()[-1:] or ["no output"]
                 row = {"part": part, "batch": batch, "error": f"failed: {tail[0][:120]}"}
         except subprocess.TimeoutExpired as stopped:
-            reached = _reached(stopped.stdout)
-            row = {"part": part, "batch": batch, "error": f"over {args.timeout:.0f} s ({reached})"}
+            last = reached(stopped.stdout)
+            row = {"part": part, "batch": batch, "error": f"over {args.timeout:.0f} s ({last})"}
         row.update(setting=setting, xla_flags=env["XLA_FLAGS"])
         row["wall_seconds"] = time.perf_counter() - t
         rows.append(row)

@@ -35,7 +35,7 @@ export PYTHONUNBUFFERED=1
 nvidia-smi -L || true
 export PYTHONPATH=/tmp/site:$PWD
 if ! python3 -c "import mujoco.mjx, jaxopt, tqdm" 2>/dev/null; then
-  timeout 120 pip install -q --target /tmp/site .whl/*.whl 2>&1 | tail -3
+  timeout 120 python3 -m pip install -q --no-index --no-deps --target /tmp/site .whl/*.whl 2>&1 | tail -3
 fi
 # Equal-sized pools of a method (its suites) trace one program: compile it once per call,
 # and once per warm machine.

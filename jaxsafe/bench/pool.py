@@ -69,6 +69,7 @@ import collections
 import dataclasses
 import math
 import pickle
+import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -178,6 +179,7 @@ def run(
     block: int | None = None,
     devices: Sequence[jax.Device] | None = None,
     distributed: bool = False,
+    timing: dict | None = None,
 ) -> tuple[dict[str, np.ndarray], dict]:
     """Runs episodes 0..episodes-1 of every env in a pool (module docstring).
 
@@ -198,6 +200,12 @@ def run(
       devices: the local devices to shard the worlds over (default: all local devices).
       distributed: split the job queue over the processes of `jax.distributed` (every
         process calls `run` alike) and gather the results in every process.
+      timing: a dict to fill with this process's wall times (seconds): "begin" (the first
+        `begin` of every group, its compilation included), "first_round" (the first
+        segment of every group, the segment's compilation included), "rounds" (segment
+        rounds after the first) and "round_seconds" (their total), and "groups" (G-world
+        groups in the pool). The compile time is about first_round minus one later
+        round's mean.
     Returns:
       outcomes: {field: (S, episodes)} for `OUTCOMES` of the final states.
       rows: {(scenario, episode): rows pytree of numpy arrays (live steps only)} when
@@ -253,10 +261,14 @@ def run(
     for i, e in jobs:
         mine[i, e] = True
     rows_of: dict = {}
+    clock = time.perf_counter()
     inputs = [group_inputs(g) for g in range(n_groups)]
-    carry = [begin_fn(*inputs[g]) for g in range(n_groups)]
+    carry = jax.block_until_ready([begin_fn(*inputs[g]) for g in range(n_groups)])
+    times = {"begin": time.perf_counter() - clock, "first_round": 0.0, "rounds": 0}
+    times.update(round_seconds=0.0, groups=n_groups)
     bar = tqdm(total=len(jobs), desc=desc, unit="episode", disable=not progress or rank != 0)
     while jobs and np.any(job_of < len(jobs)):
+        clock = time.perf_counter()
         busy = [
             g for g in range(n_groups) if np.any(job_of[g * g_size : (g + 1) * g_size] < len(jobs))
         ]
@@ -287,7 +299,15 @@ def run(
                 inputs[g] = group_inputs(g)
                 fresh = begin_fn(*inputs[g])
                 carry[g] = select_fn(jax.device_put(restart, sharding), fresh, carry[g])
+        took = time.perf_counter() - clock
+        if times["first_round"] == 0.0:
+            times["first_round"] = took
+        else:
+            times["rounds"] += 1
+            times["round_seconds"] += took
     bar.close()
+    if timing is not None:
+        timing.update(times)
     rows = {k: jax.tree.map(lambda *xs: np.concatenate(xs), *parts) for k, parts in rows_of.items()}
     if n_proc > 1:
         outcomes, rows = _gather(outcomes, rows, mine, keep_rows)

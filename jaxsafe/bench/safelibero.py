@@ -405,7 +405,9 @@ def run_cells(
       progress: a tqdm bar over the S x E episodes.
     Returns:
       {"episodes": {field: (S, E) array} for `EPISODE_FIELDS` (status_counts (S, E, 5)),
-       "seconds": wall time of the pool, compilation included}.
+       "seconds": wall time of the pool, compilation included,
+       "pool": `jaxsafe.bench.pool.run`'s timing (first calls with their compilation, and
+       the later segment rounds)}.
     """
     import jaxsafe.scenes as scenes
     from jaxsafe.bench import pool
@@ -420,6 +422,7 @@ def run_cells(
         jnp.asarray([methods.index(m) for m, _ in cells], jnp.int32),
     )
     begin, segment = _episode_fns(policy, methods, protocol)
+    timing: dict = {}
     outcomes, rows = pool.run(
         envs,
         episodes,
@@ -430,6 +433,7 @@ def run_cells(
         keep_rows=True,
         progress=progress,
         desc=desc,
+        timing=timing,
     )
     s, e = len(cells), episodes
     out = {f: np.asarray(outcomes[f]) for f in pool.OUTCOMES}
@@ -448,7 +452,7 @@ def run_cells(
         out["corrections"][i, j] = r["corrections"].sum()
         out["corrections_active"][i, j] = r["corrections_active"].sum()
         out["status_counts"][i, j] = r["status_counts"].sum(0)
-    return {"episodes": out, "seconds": time.perf_counter() - start}
+    return {"episodes": out, "seconds": time.perf_counter() - start, "pool": timing}
 
 
 # ----------------------------------------------------------------------------- statistics
@@ -750,6 +754,7 @@ def run(
             "episodes": len(cells) * episodes,
             "cells": len(cells),
             "backend": jax.default_backend(),
+            "pool": result["pool"],
         }
         if on_method is not None:
             on_method(rows, timings)
