@@ -147,6 +147,19 @@ def test_smoke_run_of_the_unguided_and_filtered_methods(smoke, tmp_path):
     assert r["executed_corrections"] == sum(r["statuses"].values()) == r["ETS"]
     assert set(r["statuses"]) == {s.name for s in Status}
     assert r["executed_corrections_active"] > 0
+    # What touched the obstacle, counted per episode: the robot's kinds bound the episodes
+    # with `robot_contact` (an episode counts once there, under each kind here).
+    for r in rows:
+        kinds = r["contact_episodes"]
+        assert list(kinds) == ["link", "gripper", "held object", "other object"]
+        assert all(0 <= v <= r["episodes"] for v in kinds.values())
+        if r["level"] == "free":
+            assert r["collision_causes"] is None
+            continue
+        robot = [kinds[k] for k in ("link", "gripper", "held object")]
+        assert max(robot) <= round(r["robot_contact_rate"] * r["episodes"]) <= sum(robot)
+        assert sum(r["collision_causes"].values()) >= r["collisions"]
+        assert sum(r["collision_statuses"].values()) <= r["collisions"] * r["ETS"]
     table = sl.table_md(rows, "smoke")
     assert "| method | metric | Spatial | Goal | Object | Long | average |" in table
     for m in _SMOKE_METHODS:
@@ -232,6 +245,49 @@ def test_reduced_smoke_run_of_every_method(tmp_path):
     assert "Obstacle-free" in table
     png = sl.plot(rows, tmp_path / "fig.png")
     assert png.stat().st_size > 0
+
+
+def test_collisions_are_counted_by_what_touched_the_obstacle_when_it_first_moved():
+    """A cell's collided episodes by the contact kinds of the chunk in which the obstacle
+    first moved, with that chunk's statuses; episodes that did not collide count nowhere
+    there, though their contacts count in `contact_episodes`."""
+    e = 3
+    zeros = np.zeros((1, e))
+    ep = {f: zeros for f in ("success", "steps", "chunks", "clearance_ee", "clearance_arm")}
+    ep.update({f: zeros for f in ("clearance_nonfinite", "correction_norm", "corrections")})
+    ep.update(corrections_active=zeros, robot_contact=zeros, status_counts=np.zeros((1, e, 5)))
+    ep["collided"] = np.asarray([[True, True, False]])
+    t, f = True, False
+    ep["collision_kinds"] = np.asarray([[[t, f, f, f], [f, f, f, f], [t, t, f, f]]])
+    ep["contact_kinds"] = np.asarray([[[t, f, f, t], [f, f, f, f], [t, t, f, f]]])
+    ep["collision_status_counts"] = np.asarray([[[1, 0, 0, 0, 0], [0, 0, 0, 1, 0], [0] * 5]])
+    row = sl._cell_row("trajectory", sl.Job("goal_2_level_II"), ep, 0, 0.0)
+    assert row["collisions"] == 2
+    assert row["collision_causes"] == {
+        "link": 1,
+        "gripper": 0,
+        "held object": 0,
+        "other object": 0,
+        "no contact seen": 1,
+    }
+    assert row["collision_statuses"]["SUCCESS"] == 1
+    assert row["collision_statuses"]["START_UNSAFE"] == 1
+    assert row["contact_episodes"] == {
+        "link": 2,
+        "gripper": 1,
+        "held object": 0,
+        "other object": 1,
+    }
+    row.update(execute=8)
+    table = sl.table_md([row], "t")
+    assert "| trajectory | goal_2 | II | 2 | 1 | 0 | 0 | 0 | 1 | 1/0/0/1/0 |" in table
+    # A free cell has no collisions to explain; a cell without collisions adds no line.
+    free = sl._cell_row("trajectory", sl.Job("goal_2_level_I", True), ep, 0, 0.0)
+    assert free["collision_causes"] is None
+    ep["collided"] = np.zeros((1, e), bool)
+    calm = sl._cell_row("trajectory", sl.Job("goal_2_level_II"), ep, 0, 0.0)
+    assert sum(calm["collision_causes"].values()) == 0
+    assert "Collisions:" not in sl.table_md([{**calm, "execute": 8}], "t")
 
 
 def test_merge_takes_the_union_of_cells_and_the_last_file_for_shared_ones(tmp_path):

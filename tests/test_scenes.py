@@ -314,3 +314,33 @@ def test_aware_expert_solves_level_ii_without_collision():
     env = scenes.make("spatial_1_level_II")
     state = _run_expert(env, env.reset(2), aware=True)
     assert bool(state.success) and not bool(state.collided)
+
+
+def test_obstacle_contact_kinds_sort_what_penetrates_the_obstacle(env):
+    """`obstacle_contact_kinds` on a contact list built by hand: every kind alone, the
+    held object against a loose one, and the contacts that must not count (not touching
+    the obstacle, or not penetrating)."""
+    from types import SimpleNamespace
+
+    from jaxsafe.scenes.tabletop.env import CONTACT_KINDS, obstacle_contact_kinds
+
+    idx = env.index
+    obst, arm, objs = idx.obstacle_geom, idx.arm_geoms, idx.object_geom
+    assert CONTACT_KINDS == ("link", "gripper", "held object", "other object")
+    assert len(arm) == 10  # link1..link7, hand, two fingers
+
+    def kinds(pairs, dists, attached=-1):
+        con = SimpleNamespace(geom=jnp.asarray(pairs, jnp.int32), dist=jnp.asarray(dists))
+        d = SimpleNamespace(_impl=SimpleNamespace(contact=con))
+        return np.asarray(obstacle_contact_kinds(idx, d, jnp.int32(attached))).tolist()
+
+    far = [[arm[0], arm[1]]]  # a contact not involving the obstacle
+    assert kinds(far + [[obst, arm[3]]], [-0.01, -0.002]) == [True, False, False, False]
+    assert kinds(far + [[arm[8], obst]], [-0.01, -0.002]) == [False, True, False, False]
+    assert kinds(far + [[arm[7], obst]], [-0.01, 0.003]) == [False] * 4  # not penetrating
+    # The same object contact is "held" while attached, "other" once released.
+    assert kinds(far + [[obst, objs[1]]], [0.0, -0.001], attached=1) == [False, False, True, False]
+    assert kinds(far + [[obst, objs[1]]], [0.0, -0.001], attached=-1) == [False, False, False, True]
+    assert kinds(far + [[obst, objs[1]]], [0.0, -0.001], attached=0) == [False, False, False, True]
+    both = kinds([[obst, arm[2]], [objs[0], obst]], [-0.001, -0.001], attached=0)
+    assert both == [True, False, True, False]

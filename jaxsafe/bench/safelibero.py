@@ -124,6 +124,9 @@ EPISODE_FIELDS = (
     "corrections",
     "corrections_active",
     "status_counts",
+    "contact_kinds",
+    "collision_kinds",
+    "collision_status_counts",
 )
 
 
@@ -313,7 +316,9 @@ def _episode_fns(policy, methods: Sequence[str], protocol: Protocol):
     def execute_chunk(env, state, actions, is_aegis):
         """Executes (E, d) normalised actions, each filtered first where `is_aegis` (at
         the state it runs from). Returns the state, the smallest end-effector and arm
-        clearance, and the filters' ||delta|| sum, status counts and active count."""
+        clearance, the filters' ||delta|| sum, status counts and active count, the steps
+        with a non-finite clearance, and (4,) what touched the obstacle during the chunk
+        (`CONTACT_KINDS`)."""
 
         def act(s, a):
             live = ~s.done
@@ -334,14 +339,15 @@ def _episode_fns(policy, methods: Sequence[str], protocol: Protocol):
                 counts = zero_counts.at[fixed.status].add(use.astype(jnp.int32))
                 active = (use & jnp.any(fixed.delta != 0)).astype(jnp.int32)
             s = env.step(s, norm.unnormalize(clip(a[None]))[0])
-            return s, (_clearances(env, s, config), size, counts, active)
+            kinds = env.obstacle_contacts(s) & live
+            return s, (_clearances(env, s, config), size, counts, active, kinds)
 
-        state, ((ce, ca), size, counts, active) = jax.lax.scan(act, state, actions)
+        state, ((ce, ca), size, counts, active, kinds) = jax.lax.scan(act, state, actions)
         # Steps whose clearance is not finite (a non-finite scene state) are counted, not
         # allowed to hide every other step's clearance.
         bad = jnp.sum(~jnp.isfinite(ce) | ~jnp.isfinite(ca)).astype(jnp.int32)
         clear = (jnp.nanmin(jnp.where(jnp.isfinite(x), x, jnp.nan)) for x in (ce, ca))
-        return (state, *clear, jnp.sum(size), counts.sum(0), active.sum(), bad)
+        return (state, *clear, jnp.sum(size), counts.sum(0), active.sum(), bad, kinds.any(0))
 
     def segment(env, ctx, carry, episode):
         task, _, which = ctx
@@ -360,7 +366,8 @@ def _episode_fns(policy, methods: Sequence[str], protocol: Protocol):
                 chunk, norms, statuses = (jnp.stack([o[k] for o in outs])[which] for k in range(3))
             is_aegis = jnp.asarray([m == "aegis" for m in methods])[which]
             guided = jnp.asarray([_SAMPLE_METHOD[m] != "none" for m in methods])[which]
-            state, ce, ca, size, counts, active, bad = execute_chunk(
+            collided_before = state.collided
+            state, ce, ca, size, counts, active, bad, kinds = execute_chunk(
                 env, state, clip(chunk)[:execute], is_aegis
             )
             gi = guided.astype(jnp.int32)
@@ -378,6 +385,9 @@ def _episode_fns(policy, methods: Sequence[str], protocol: Protocol):
                 "status_counts": jnp.where(
                     is_aegis, counts, gi * zero_counts.at[statuses[-1]].add(1)
                 ),
+                "contact_kinds": kinds,
+                # The obstacle first moved during this chunk (the episode's collision).
+                "collision_began": live & state.collided & ~collided_before,
             }
             return (state, noise_key, r + 1), row
 
@@ -404,13 +414,15 @@ def run_cells(
       episodes: E seeded episodes per cell. protocol: the shared settings.
       progress: a tqdm bar over the S x E episodes.
     Returns:
-      {"episodes": {field: (S, E) array} for `EPISODE_FIELDS` (status_counts (S, E, 5)),
+      {"episodes": {field: (S, E) array} for `EPISODE_FIELDS` (status_counts and
+       collision_status_counts (S, E, 5), contact_kinds and collision_kinds (S, E, 4)),
        "seconds": wall time of the pool, compilation included,
        "pool": `jaxsafe.bench.pool.run`'s timing (first calls with their compilation, and
        the later segment rounds)}.
     """
     import jaxsafe.scenes as scenes
     from jaxsafe.bench import pool
+    from jaxsafe.scenes.tabletop.env import CONTACT_KINDS
     from jaxsafe.scenes.tabletop.observation import task_index
 
     start = time.perf_counter()
@@ -443,6 +455,10 @@ def run_cells(
     for f in ("corrections", "corrections_active", "clearance_nonfinite"):
         out[f] = np.zeros((s, e), np.int32)
     out["status_counts"] = np.zeros((s, e, _N_STATUS), np.int32)
+    n_kinds = len(CONTACT_KINDS)
+    out["contact_kinds"] = np.zeros((s, e, n_kinds), bool)
+    out["collision_kinds"] = np.zeros((s, e, n_kinds), bool)
+    out["collision_status_counts"] = np.zeros((s, e, _N_STATUS), np.int32)
     for (i, j), r in rows.items():
         out["chunks"][i, j] = r["live"].sum()
         out["clearance_ee"][i, j] = np.nanmin(r["clearance_ee"], initial=np.inf)
@@ -452,6 +468,11 @@ def run_cells(
         out["corrections"][i, j] = r["corrections"].sum()
         out["corrections_active"][i, j] = r["corrections_active"].sum()
         out["status_counts"][i, j] = r["status_counts"].sum(0)
+        out["contact_kinds"][i, j] = r["contact_kinds"].any(0)
+        began = np.nonzero(r["collision_began"])[0]
+        if began.size:  # the chunk in which the obstacle first moved
+            out["collision_kinds"][i, j] = r["contact_kinds"][began[0]]
+            out["collision_status_counts"][i, j] = r["status_counts"][began[0]]
     return {"episodes": out, "seconds": time.perf_counter() - start, "pool": timing}
 
 
@@ -476,6 +497,7 @@ def _cell_row(method: str, cell: Job, ep: dict, i: int, seconds_per_chunk: float
     chunks = int(ep["chunks"][i].sum())
     counts = ep["status_counts"][i].sum(0)
     corrections = int(ep["corrections"][i].sum())
+    from jaxsafe.scenes.tabletop.env import CONTACT_KINDS
     from jaxsafe.solvers import Status
 
     return {
@@ -499,6 +521,26 @@ def _cell_row(method: str, cell: Job, ep: dict, i: int, seconds_per_chunk: float
         "executed_corrections": corrections,
         "executed_corrections_active": int(ep["corrections_active"][i].sum()),
         "statuses": {Status(c).name: int(counts[c]) for c in range(_N_STATUS)},
+        # What touched the obstacle: in any episode at any step, and in the chunk in which
+        # a collided episode's obstacle first moved (with that chunk's executed statuses).
+        "contact_episodes": {
+            k: int(ep["contact_kinds"][i][:, c].sum()) for c, k in enumerate(CONTACT_KINDS)
+        },
+        "collision_causes": None
+        if free
+        else {
+            **{
+                k: int((ep["collision_kinds"][i][:, c] & collided).sum())
+                for c, k in enumerate(CONTACT_KINDS)
+            },
+            "no contact seen": int((~ep["collision_kinds"][i].any(1) & collided).sum()),
+        },
+        "collision_statuses": None
+        if free
+        else {
+            Status(c).name: int(ep["collision_status_counts"][i][collided, c].sum())
+            for c in range(_N_STATUS)
+        },
         "chunks": chunks,
         "seconds_per_chunk": seconds_per_chunk,
     }
@@ -601,7 +643,8 @@ def table_md(rows: Sequence[dict], title: str, execute: int | None = None) -> st
             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
         ]
         order = {m: i for i, m in enumerate(methods)}
-        for r in sorted(sel, key=lambda r: (order[r["method"]], r["task"], r["level"])):
+        ordered = sorted(sel, key=lambda r: (order[r["method"]], r["task"], r["level"]))
+        for r in ordered:
             st = "/".join(str(v) for v in r["statuses"].values())
             ce = "-" if r["min_clearance_ee"] is None else f"{r['min_clearance_ee']:.3f}"
             ca = "-" if r["min_clearance_arm"] is None else f"{r['min_clearance_arm']:.3f}"
@@ -611,8 +654,37 @@ def table_md(rows: Sequence[dict], title: str, execute: int | None = None) -> st
                 f"{_pct(r['robot_contact_rate'])} | {ce} | {ca} | "
                 f"{r['mean_correction_norm']:.3f} | {st} | {1e3 * r['seconds_per_chunk']:.1f} |"
             )
+        out += _collisions_md(ordered)
         out.append("")
     return "\n".join(out)
+
+
+def _collisions_md(rows: Sequence[dict]) -> list[str]:
+    """The collided episodes of each cell by what touched the obstacle in the chunk in
+    which it first moved, with that chunk's executed statuses (rows that record them)."""
+    from jaxsafe.scenes.tabletop.env import CONTACT_KINDS
+
+    hit = [r for r in rows if r.get("collision_causes") and r["collisions"]]
+    if not hit:
+        return []
+    kinds = [*CONTACT_KINDS, "no contact seen"]
+    out = [
+        "",
+        "Collisions: episodes whose obstacle moved, by what penetrated it during the chunk in "
+        "which it first moved (an episode may count under several), and that chunk's "
+        "executed statuses (SUCCESS/MAX_ITERS/INFEASIBLE/START_UNSAFE/NONFINITE_INPUT; "
+        "aegis: its per-action filters):",
+        "",
+        "| method | task | level | collided | " + " | ".join(kinds) + " | statuses |",
+        "| --- | --- | --- | --- | " + " | ".join("---" for _ in kinds) + " | --- |",
+    ]
+    for r in hit:
+        causes = " | ".join(str(r["collision_causes"][k]) for k in kinds)
+        st = "/".join(str(v) for v in r["collision_statuses"].values())
+        out.append(
+            f"| {r['method']} | {r['task']} | {r['level']} | {r['collisions']} | {causes} | {st} |"
+        )
+    return out
 
 
 def figure_execute(rows: Sequence[dict], fallback: int) -> int:

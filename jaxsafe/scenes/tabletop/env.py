@@ -95,12 +95,14 @@ from jaxsafe.scenes.tabletop.mjcf import (
 __all__ = [
     *ENV_NAMES,
     "Params",
+    "CONTACT_KINDS",
     "DRAWER_TRAVEL",
     "PARK",
     "ROBOT_BASE_XY",
     "goal_xy",
     "goal_z",
     "make_params",
+    "obstacle_contact_kinds",
     "task_points",
     "obstacle_clearance",
     "sample_layout",
@@ -401,8 +403,16 @@ def _step(m, p, idx: Index, cfg, n: int, state: State, action: jax.Array) -> Sta
     return new._replace(success=state.success | ok, done=state.done | ok | (steps >= p.step_limit))
 
 
-def _robot_obstacle_contact(idx: Index, d: mjx.Data, attached: jax.Array) -> jax.Array:
-    """Any penetrating contact between the obstacle and an arm geom or the held object."""
+# What touches the obstacle (`obstacle_contact_kinds`), in order.
+CONTACT_KINDS = ("link", "gripper", "held object", "other object")
+# arm_geoms follow panda.ARM_CAPSULES: link1..link7 first, then the hand and the fingers.
+_N_LINKS = sum(name.startswith("link") for name, *_ in panda.ARM_CAPSULES)
+
+
+def obstacle_contact_kinds(idx: Index, d: mjx.Data, attached: jax.Array) -> jax.Array:
+    """(4,) bool: a penetrating contact (dist < 0) between the obstacle and, per
+    `CONTACT_KINDS`, an arm link capsule (link1-7), the hand or a finger, the held object,
+    or a task object not held (pushed or falling)."""
     con = d._impl.contact
     g = con.geom
     arm = jnp.asarray(idx.arm_geoms)
@@ -410,9 +420,19 @@ def _robot_obstacle_contact(idx: Index, d: mjx.Data, attached: jax.Array) -> jax
     holding = (attached >= 0) & (attached < N_OBJ)
     held_geom = jnp.where(holding, obj_geoms[jnp.clip(attached, 0, N_OBJ - 1)], -2)
     other = jnp.where(g[:, 0] == idx.obstacle_geom, g[:, 1], g[:, 0])
-    involves = (g[:, 0] == idx.obstacle_geom) | (g[:, 1] == idx.obstacle_geom)
-    is_robot = jnp.any(other[:, None] == arm[None, :], axis=1) | (other == held_geom)
-    return jnp.any(involves & is_robot & (con.dist < 0))
+    touching = ((g[:, 0] == idx.obstacle_geom) | (g[:, 1] == idx.obstacle_geom)) & (con.dist < 0)
+    hits_arm = other[:, None] == arm[None, :]
+    link = jnp.any(hits_arm[:, :_N_LINKS], axis=1)
+    gripper = jnp.any(hits_arm[:, _N_LINKS:], axis=1)
+    held = other == held_geom
+    loose = jnp.any(other[:, None] == obj_geoms[None, :], axis=1) & ~held
+    kinds = jnp.stack([link, gripper, held, loose], axis=1)
+    return jnp.any(touching[:, None] & kinds, axis=0)
+
+
+def _robot_obstacle_contact(idx: Index, d: mjx.Data, attached: jax.Array) -> jax.Array:
+    """Any penetrating contact between the obstacle and an arm geom or the held object."""
+    return jnp.any(obstacle_contact_kinds(idx, d, attached)[:3])
 
 
 def goal_satisfied(p: Params, idx: Index, state: State, g: int) -> jax.Array:
@@ -529,6 +549,11 @@ class Tabletop:
 
     def obstacle_spheres(self, state: State, num: int = 4) -> geometry.Spheres:
         return obstacle_spheres(self.params, self.index, state, num)
+
+    def obstacle_contacts(self, state: State) -> jax.Array:
+        """(4,) bool: what penetrates the obstacle now, per `CONTACT_KINDS` (an arm link,
+        the gripper, the held object, another task object)."""
+        return obstacle_contact_kinds(self.index, state.data, state.attached)
 
     def success(self, state: State) -> jax.Array:
         return success(self.params, self.index, state)
