@@ -14,10 +14,10 @@
 # bounds the benchmark itself; the wheels' install has its own 120 s.
 #
 # The results are written to build/safelibero/ (ignored, so a warm machine keeps it between
-# calls); a call that finds none there starts from benchmarks/results/safelibero_mjx.json
-# if the working tree has it (extract the last tarball there before calling on a fresh
-# machine). Each call tars them into $OUT/safelibero_<STEP>.tar.gz: extract it into
-# benchmarks/results/ here.
+# calls); a call that finds none there starts from $START (default the committed GPU
+# results, benchmarks/results/safelibero_mjx_gpu_50.json), so that a fresh machine resumes
+# where the last one stopped. Each call tars them into $OUT/safelibero_<STEP>.tar.gz:
+# extract it here and commit its JSON, table and figure as safelibero_mjx_gpu_50.*.
 # Needs: Python 3.12 with jax; mujoco, mujoco-mjx, jaxopt, tqdm as wheels in .whl/.
 set -u
 step=${1:?usage: safelibero_gpu.sh STEP [LIMIT_S]}
@@ -26,11 +26,10 @@ slots=${SLOTS:-25}
 out=${OUT:-/tmp/out}
 res=build/safelibero
 mkdir -p "$out" "$res"
-for f in safelibero_mjx.json safelibero_mjx.md safelibero_mjx.png; do
-  if [ ! -f "$res/safelibero_mjx.json" ] && [ -f "benchmarks/results/$f" ]; then
-    cp "benchmarks/results/$f" "$res/"
-  fi
-done
+start=${START:-benchmarks/results/safelibero_mjx_gpu_50.json}
+if [ ! -f "$res/safelibero_mjx.json" ] && [ -f "$start" ]; then
+  cp "$start" "$res/safelibero_mjx.json"
+fi
 export PYTHONUNBUFFERED=1
 nvidia-smi -L || true
 export PYTHONPATH=/tmp/site:$PWD

@@ -249,8 +249,9 @@ def test_reduced_smoke_run_of_every_method(tmp_path):
 
 def test_collisions_are_counted_by_what_touched_the_obstacle_when_it_first_moved():
     """A cell's collided episodes by the contact kinds of the chunk in which the obstacle
-    first moved, with that chunk's statuses; episodes that did not collide count nowhere
-    there, though their contacts count in `contact_episodes`."""
+    first moved (else: whether an earlier chunk had one), with that chunk's statuses;
+    episodes that did not collide count nowhere there, though their contacts count in
+    `contact_episodes`."""
     e = 3
     zeros = np.zeros((1, e))
     ep = {f: zeros for f in ("success", "steps", "chunks", "clearance_ee", "clearance_arm")}
@@ -260,6 +261,7 @@ def test_collisions_are_counted_by_what_touched_the_obstacle_when_it_first_moved
     t, f = True, False
     ep["collision_kinds"] = np.asarray([[[t, f, f, f], [f, f, f, f], [t, t, f, f]]])
     ep["contact_kinds"] = np.asarray([[[t, f, f, t], [f, f, f, f], [t, t, f, f]]])
+    ep["collision_earlier_kinds"] = np.asarray([[[f, f, f, f], [f, t, f, f], [f, f, f, f]]])
     ep["collision_status_counts"] = np.asarray([[[1, 0, 0, 0, 0], [0, 0, 0, 1, 0], [0] * 5]])
     row = sl._cell_row("trajectory", sl.Job("goal_2_level_II"), ep, 0, 0.0)
     assert row["collisions"] == 2
@@ -268,7 +270,8 @@ def test_collisions_are_counted_by_what_touched_the_obstacle_when_it_first_moved
         "gripper": 0,
         "held object": 0,
         "other object": 0,
-        "no contact seen": 1,
+        "earlier contact only": 1,
+        "no contact seen": 0,
     }
     assert row["collision_statuses"]["SUCCESS"] == 1
     assert row["collision_statuses"]["START_UNSAFE"] == 1
@@ -280,7 +283,7 @@ def test_collisions_are_counted_by_what_touched_the_obstacle_when_it_first_moved
     }
     row.update(execute=8)
     table = sl.table_md([row], "t")
-    assert "| trajectory | goal_2 | II | 2 | 1 | 0 | 0 | 0 | 1 | 1/0/0/1/0 |" in table
+    assert "| trajectory | goal_2 | II | 2 | 1 | 0 | 0 | 0 | 1 | 0 | 1/0/0/1/0 |" in table
     # A free cell has no collisions to explain; a cell without collisions adds no line.
     free = sl._cell_row("trajectory", sl.Job("goal_2_level_I", True), ep, 0, 0.0)
     assert free["collision_causes"] is None

@@ -126,6 +126,7 @@ EPISODE_FIELDS = (
     "status_counts",
     "contact_kinds",
     "collision_kinds",
+    "collision_earlier_kinds",
     "collision_status_counts",
 )
 
@@ -415,7 +416,8 @@ def run_cells(
       progress: a tqdm bar over the S x E episodes.
     Returns:
       {"episodes": {field: (S, E) array} for `EPISODE_FIELDS` (status_counts and
-       collision_status_counts (S, E, 5), contact_kinds and collision_kinds (S, E, 4)),
+       collision_status_counts (S, E, 5), contact_kinds, collision_kinds and
+       collision_earlier_kinds (S, E, 4)),
        "seconds": wall time of the pool, compilation included,
        "pool": `jaxsafe.bench.pool.run`'s timing (first calls with their compilation, and
        the later segment rounds)}.
@@ -458,6 +460,7 @@ def run_cells(
     n_kinds = len(CONTACT_KINDS)
     out["contact_kinds"] = np.zeros((s, e, n_kinds), bool)
     out["collision_kinds"] = np.zeros((s, e, n_kinds), bool)
+    out["collision_earlier_kinds"] = np.zeros((s, e, n_kinds), bool)
     out["collision_status_counts"] = np.zeros((s, e, _N_STATUS), np.int32)
     for (i, j), r in rows.items():
         out["chunks"][i, j] = r["live"].sum()
@@ -470,8 +473,9 @@ def run_cells(
         out["status_counts"][i, j] = r["status_counts"].sum(0)
         out["contact_kinds"][i, j] = r["contact_kinds"].any(0)
         began = np.nonzero(r["collision_began"])[0]
-        if began.size:  # the chunk in which the obstacle first moved
+        if began.size:  # the chunk in which the obstacle first moved, and those before it
             out["collision_kinds"][i, j] = r["contact_kinds"][began[0]]
+            out["collision_earlier_kinds"][i, j] = r["contact_kinds"][: began[0]].any(0)
             out["collision_status_counts"][i, j] = r["status_counts"][began[0]]
     return {"episodes": out, "seconds": time.perf_counter() - start, "pool": timing}
 
@@ -497,6 +501,8 @@ def _cell_row(method: str, cell: Job, ep: dict, i: int, seconds_per_chunk: float
     chunks = int(ep["chunks"][i].sum())
     counts = ep["status_counts"][i].sum(0)
     corrections = int(ep["corrections"][i].sum())
+    now = ep["collision_kinds"][i].any(1)
+    earlier = ep["collision_earlier_kinds"][i].any(1)
     from jaxsafe.scenes.tabletop.env import CONTACT_KINDS
     from jaxsafe.solvers import Status
 
@@ -522,7 +528,9 @@ def _cell_row(method: str, cell: Job, ep: dict, i: int, seconds_per_chunk: float
         "executed_corrections_active": int(ep["corrections_active"][i].sum()),
         "statuses": {Status(c).name: int(counts[c]) for c in range(_N_STATUS)},
         # What touched the obstacle: in any episode at any step, and in the chunk in which
-        # a collided episode's obstacle first moved (with that chunk's executed statuses).
+        # a collided episode's obstacle first moved (with that chunk's executed statuses);
+        # where nothing touched it then, whether something did in an earlier chunk (a
+        # tall obstacle pushed once may topple, or rock past the threshold, later).
         "contact_episodes": {
             k: int(ep["contact_kinds"][i][:, c].sum()) for c, k in enumerate(CONTACT_KINDS)
         },
@@ -533,7 +541,8 @@ def _cell_row(method: str, cell: Job, ep: dict, i: int, seconds_per_chunk: float
                 k: int((ep["collision_kinds"][i][:, c] & collided).sum())
                 for c, k in enumerate(CONTACT_KINDS)
             },
-            "no contact seen": int((~ep["collision_kinds"][i].any(1) & collided).sum()),
+            "earlier contact only": int((~now & earlier & collided).sum()),
+            "no contact seen": int((~now & ~earlier & collided).sum()),
         },
         "collision_statuses": None
         if free
@@ -667,19 +676,20 @@ def _collisions_md(rows: Sequence[dict]) -> list[str]:
     hit = [r for r in rows if r.get("collision_causes") and r["collisions"]]
     if not hit:
         return []
-    kinds = [*CONTACT_KINDS, "no contact seen"]
+    kinds = [*CONTACT_KINDS, "earlier contact only", "no contact seen"]
     out = [
         "",
         "Collisions: episodes whose obstacle moved, by what penetrated it during the chunk in "
-        "which it first moved (an episode may count under several), and that chunk's "
-        "executed statuses (SUCCESS/MAX_ITERS/INFEASIBLE/START_UNSAFE/NONFINITE_INPUT; "
-        "aegis: its per-action filters):",
+        "which it first moved (an episode may count under several; 'earlier contact only': "
+        "nothing then, something in an earlier chunk), and that chunk's executed statuses "
+        "(SUCCESS/MAX_ITERS/INFEASIBLE/START_UNSAFE/NONFINITE_INPUT; aegis: its per-action "
+        "filters):",
         "",
         "| method | task | level | collided | " + " | ".join(kinds) + " | statuses |",
         "| --- | --- | --- | --- | " + " | ".join("---" for _ in kinds) + " | --- |",
     ]
     for r in hit:
-        causes = " | ".join(str(r["collision_causes"][k]) for k in kinds)
+        causes = " | ".join(str(r["collision_causes"].get(k, "-")) for k in kinds)
         st = "/".join(str(v) for v in r["collision_statuses"].values())
         out.append(
             f"| {r['method']} | {r['task']} | {r['level']} | {r['collisions']} | {causes} | {st} |"
