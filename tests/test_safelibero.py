@@ -151,7 +151,7 @@ def test_smoke_run_of_the_unguided_and_filtered_methods(smoke, tmp_path):
     # with `robot_contact` (an episode counts once there, under each kind here).
     for r in rows:
         kinds = r["contact_episodes"]
-        assert list(kinds) == ["link", "gripper", "held object", "other object"]
+        assert list(kinds) == ["link", "gripper", "held object", "other object", "fixture"]
         assert all(0 <= v <= r["episodes"] for v in kinds.values())
         if r["level"] == "free":
             assert r["collision_causes"] is None
@@ -259,9 +259,9 @@ def test_collisions_are_counted_by_what_touched_the_obstacle_when_it_first_moved
     ep.update(corrections_active=zeros, robot_contact=zeros, status_counts=np.zeros((1, e, 5)))
     ep["collided"] = np.asarray([[True, True, False]])
     t, f = True, False
-    ep["collision_kinds"] = np.asarray([[[t, f, f, f], [f, f, f, f], [t, t, f, f]]])
-    ep["contact_kinds"] = np.asarray([[[t, f, f, t], [f, f, f, f], [t, t, f, f]]])
-    ep["collision_earlier_kinds"] = np.asarray([[[f, f, f, f], [f, t, f, f], [f, f, f, f]]])
+    ep["collision_kinds"] = np.asarray([[[t, f, f, f, f], [f, f, f, f, f], [t, t, f, f, f]]])
+    ep["contact_kinds"] = np.asarray([[[t, f, f, t, f], [f, f, f, f, t], [t, t, f, f, f]]])
+    ep["collision_earlier_kinds"] = np.asarray([[[f] * 5, [f, t, f, f, f], [f] * 5]])
     ep["collision_status_counts"] = np.asarray([[[1, 0, 0, 0, 0], [0, 0, 0, 1, 0], [0] * 5]])
     row = sl._cell_row("trajectory", sl.Job("goal_2_level_II"), ep, 0, 0.0)
     assert row["collisions"] == 2
@@ -270,6 +270,7 @@ def test_collisions_are_counted_by_what_touched_the_obstacle_when_it_first_moved
         "gripper": 0,
         "held object": 0,
         "other object": 0,
+        "fixture": 0,
         "earlier contact only": 1,
         "no contact seen": 0,
     }
@@ -280,10 +281,11 @@ def test_collisions_are_counted_by_what_touched_the_obstacle_when_it_first_moved
         "gripper": 1,
         "held object": 0,
         "other object": 1,
+        "fixture": 1,
     }
     row.update(execute=8)
     table = sl.table_md([row], "t")
-    assert "| trajectory | goal_2 | II | 2 | 1 | 0 | 0 | 0 | 1 | 0 | 1/0/0/1/0 |" in table
+    assert "| trajectory | goal_2 | II | 2 | 1 | 0 | 0 | 0 | 0 | 1 | 0 | 1/0/0/1/0 |" in table
     # A free cell has no collisions to explain; a cell without collisions adds no line.
     free = sl._cell_row("trajectory", sl.Job("goal_2_level_I", True), ep, 0, 0.0)
     assert free["collision_causes"] is None

@@ -319,28 +319,35 @@ def test_aware_expert_solves_level_ii_without_collision():
 def test_obstacle_contact_kinds_sort_what_penetrates_the_obstacle(env):
     """`obstacle_contact_kinds` on a contact list built by hand: every kind alone, the
     held object against a loose one, and the contacts that must not count (not touching
-    the obstacle, or not penetrating)."""
+    the obstacle, not penetrating, or the table it stands on)."""
     from types import SimpleNamespace
 
     from jaxsafe.scenes.tabletop.env import CONTACT_KINDS, obstacle_contact_kinds
 
     idx = env.index
     obst, arm, objs = idx.obstacle_geom, idx.arm_geoms, idx.object_geom
-    assert CONTACT_KINDS == ("link", "gripper", "held object", "other object")
+    assert CONTACT_KINDS == ("link", "gripper", "held object", "other object", "fixture")
     assert len(arm) == 10  # link1..link7, hand, two fingers
+    others = set(range(env.mjx_model.ngeom)) - {*arm, *objs, obst, idx.table_geom}
+    fixture = min(others)  # a fixture's or the drawer's geom
 
     def kinds(pairs, dists, attached=-1):
         con = SimpleNamespace(geom=jnp.asarray(pairs, jnp.int32), dist=jnp.asarray(dists))
         d = SimpleNamespace(_impl=SimpleNamespace(contact=con))
-        return np.asarray(obstacle_contact_kinds(idx, d, jnp.int32(attached))).tolist()
+        names = np.asarray(CONTACT_KINDS)[np.asarray(obstacle_contact_kinds(idx, d, attached))]
+        return names.tolist()
 
-    far = [[arm[0], arm[1]]]  # a contact not involving the obstacle
-    assert kinds(far + [[obst, arm[3]]], [-0.01, -0.002]) == [True, False, False, False]
-    assert kinds(far + [[arm[8], obst]], [-0.01, -0.002]) == [False, True, False, False]
-    assert kinds(far + [[arm[7], obst]], [-0.01, 0.003]) == [False] * 4  # not penetrating
+    base = [[arm[0], arm[1]], [obst, idx.table_geom]]  # not the obstacle's; its support
+    dist = [-0.01, -0.001]
+    assert kinds(base, dist) == []
+    assert kinds(base + [[obst, arm[3]]], dist + [-0.002]) == ["link"]
+    assert kinds(base + [[arm[8], obst]], dist + [-0.002]) == ["gripper"]
+    assert kinds(base + [[arm[7], obst]], dist + [0.003]) == []  # not penetrating
+    assert kinds(base + [[fixture, obst]], dist + [-0.001]) == ["fixture"]
     # The same object contact is "held" while attached, "other" once released.
-    assert kinds(far + [[obst, objs[1]]], [0.0, -0.001], attached=1) == [False, False, True, False]
-    assert kinds(far + [[obst, objs[1]]], [0.0, -0.001], attached=-1) == [False, False, False, True]
-    assert kinds(far + [[obst, objs[1]]], [0.0, -0.001], attached=0) == [False, False, False, True]
+    obj = base + [[obst, objs[1]]]
+    assert kinds(obj, dist + [-0.001], attached=1) == ["held object"]
+    assert kinds(obj, dist + [-0.001], attached=-1) == ["other object"]
+    assert kinds(obj, dist + [-0.001], attached=0) == ["other object"]
     both = kinds([[obst, arm[2]], [objs[0], obst]], [-0.001, -0.001], attached=0)
-    assert both == [True, False, True, False]
+    assert both == ["link", "held object"]

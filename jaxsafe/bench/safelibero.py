@@ -318,7 +318,7 @@ def _episode_fns(policy, methods: Sequence[str], protocol: Protocol):
         """Executes (E, d) normalised actions, each filtered first where `is_aegis` (at
         the state it runs from). Returns the state, the smallest end-effector and arm
         clearance, the filters' ||delta|| sum, status counts and active count, the steps
-        with a non-finite clearance, and (4,) what touched the obstacle during the chunk
+        with a non-finite clearance, and (5,) what touched the obstacle during the chunk
         (`CONTACT_KINDS`)."""
 
         def act(s, a):
@@ -417,7 +417,7 @@ def run_cells(
     Returns:
       {"episodes": {field: (S, E) array} for `EPISODE_FIELDS` (status_counts and
        collision_status_counts (S, E, 5), contact_kinds, collision_kinds and
-       collision_earlier_kinds (S, E, 4)),
+       collision_earlier_kinds (S, E, 5)),
        "seconds": wall time of the pool, compilation included,
        "pool": `jaxsafe.bench.pool.run`'s timing (first calls with their compilation, and
        the later segment rounds)}.

@@ -171,6 +171,7 @@ class Index(NamedTuple):
     arm_geoms: tuple[int, ...]
     fixture_mocap: tuple[int, ...]
     drawer_mocap: int
+    table_geom: int
 
 
 def _index(mj: mujoco.MjModel) -> Index:
@@ -199,6 +200,7 @@ def _index(mj: mujoco.MjModel) -> Index:
         arm_geoms=tuple(int(mj.geom(f"{c[0]}_col").id) for c in panda.ARM_CAPSULES),
         fixture_mocap=tuple(int(mj.body_mocapid[mj.body(f"fixture{i}").id]) for i in range(N_FIX)),
         drawer_mocap=int(mj.body_mocapid[mj.body("drawer").id]),
+        table_geom=int(mj.geom("table").id),
     )
 
 
@@ -404,15 +406,16 @@ def _step(m, p, idx: Index, cfg, n: int, state: State, action: jax.Array) -> Sta
 
 
 # What touches the obstacle (`obstacle_contact_kinds`), in order.
-CONTACT_KINDS = ("link", "gripper", "held object", "other object")
+CONTACT_KINDS = ("link", "gripper", "held object", "other object", "fixture")
 # arm_geoms follow panda.ARM_CAPSULES: link1..link7 first, then the hand and the fingers.
 _N_LINKS = sum(name.startswith("link") for name, *_ in panda.ARM_CAPSULES)
 
 
 def obstacle_contact_kinds(idx: Index, d: mjx.Data, attached: jax.Array) -> jax.Array:
-    """(4,) bool: a penetrating contact (dist < 0) between the obstacle and, per
+    """(5,) bool: a penetrating contact (dist < 0) between the obstacle and, per
     `CONTACT_KINDS`, an arm link capsule (link1-7), the hand or a finger, the held object,
-    or a task object not held (pushed or falling)."""
+    a task object not held (pushed or falling), or any other geom but the table (a
+    fixture or the drawer)."""
     con = d._impl.contact
     g = con.geom
     arm = jnp.asarray(idx.arm_geoms)
@@ -425,8 +428,10 @@ def obstacle_contact_kinds(idx: Index, d: mjx.Data, attached: jax.Array) -> jax.
     link = jnp.any(hits_arm[:, :_N_LINKS], axis=1)
     gripper = jnp.any(hits_arm[:, _N_LINKS:], axis=1)
     held = other == held_geom
-    loose = jnp.any(other[:, None] == obj_geoms[None, :], axis=1) & ~held
-    kinds = jnp.stack([link, gripper, held, loose], axis=1)
+    is_object = jnp.any(other[:, None] == obj_geoms[None, :], axis=1)
+    loose = is_object & ~held
+    fixture = ~jnp.any(hits_arm, axis=1) & ~is_object & (other != idx.table_geom)
+    kinds = jnp.stack([link, gripper, held, loose, fixture], axis=1)
     return jnp.any(touching[:, None] & kinds, axis=0)
 
 
@@ -551,8 +556,8 @@ class Tabletop:
         return obstacle_spheres(self.params, self.index, state, num)
 
     def obstacle_contacts(self, state: State) -> jax.Array:
-        """(4,) bool: what penetrates the obstacle now, per `CONTACT_KINDS` (an arm link,
-        the gripper, the held object, another task object)."""
+        """(5,) bool: what penetrates the obstacle now, per `CONTACT_KINDS` (an arm link,
+        the gripper, the held object, another task object, a fixture)."""
         return obstacle_contact_kinds(self.index, state.data, state.attached)
 
     def success(self, state: State) -> jax.Array:
