@@ -180,12 +180,15 @@ def test_level_II_obstacles_stand_across_the_path_clear_of_the_forearm():
 # ----------------------------------------------------------------------------- collisions
 
 
-def _drive_to(env, state, target, steps):
-    """Moves the TCP towards `target` (3,) with the gripper open."""
+def _drive_to(env, state, target, steps, seen=None):
+    """Moves the TCP towards `target` (3,) with the gripper open; ORs what touched the
+    obstacle at each step into `seen` (5,) if given."""
     for _ in range(steps):
         delta = (jnp.asarray(target) - env.tcp(state)) / env.controller.translation_step
         a = jnp.concatenate([jnp.clip(delta, -1, 1), jnp.zeros(3), -jnp.ones(1)])
         state = env.step(state, a.astype(jnp.float32))
+        if seen is not None:
+            seen |= np.asarray(env.obstacle_contacts(state))
     return state
 
 
@@ -229,10 +232,13 @@ def test_push_collides(env, low_state):
     # The open fingers (x-extent 1 cm) start 8 cm from the obstacle's face; 15 cm of
     # travel pushes it about 7 cm.
     state = _place_obstacle(env, low_state, (tcp[0] + 0.09 + hx, tcp[1], hz))
-    state = _drive_to(env, state, tcp + np.array([0.15, 0.0, 0.0]), 18)
+    seen = np.zeros(5, bool)
+    state = _drive_to(env, state, tcp + np.array([0.15, 0.0, 0.0]), 18, seen)
     moved = float(jnp.sum(jnp.abs(env.obstacle_pos(state) - state.obstacle_start)))
     assert moved > 0.03
     assert bool(state.collided) and bool(state.robot_contact)
+    # The gripper pushed it; no object or fixture touched it (CONTACT_KINDS' order).
+    assert seen[1] and not seen[2:].any(), seen
     assert int(state.first_collision) > int(low_state.steps)
 
 
@@ -243,7 +249,9 @@ def test_near_miss_does_not_collide(env, low_state):
     # radius 0.03 m along the finger axis (world y at home). 1 cm of clearance beyond it.
     y_off = 0.085 + 0.03 + hy + 0.01
     state = _place_obstacle(env, low_state, (tcp[0] + 0.09 + hx, tcp[1] - y_off, hz))
-    state = _drive_to(env, state, tcp + np.array([0.25, 0.0, 0.0]), 28)
+    seen = np.zeros(5, bool)
+    state = _drive_to(env, state, tcp + np.array([0.25, 0.0, 0.0]), 28, seen)
+    assert not seen.any(), seen
     assert float(env.tcp(state)[0]) > tcp[0] + 0.2  # it did pass the obstacle
     moved = float(jnp.sum(jnp.abs(env.obstacle_pos(state) - state.obstacle_start)))
     assert moved < tt.COLLISION_THRESHOLD

@@ -30,7 +30,8 @@ displacement) from where it settled. Objects are placed touching their supports 
 settle during the first `SETTLE_STEPS` = 2 control steps (the arm is then still near its
 home pose, > 0.2 m above everything); the obstacle's reference position is taken after
 them. `robot_contact` additionally reports any penetrating contact between the obstacle
-and the arm or a held object.
+and the arm or a held object in any physics substep; `obstacle_contacts` says what touched
+it during the last control step.
 
 One compiled program for every scenario: all 32 scenes have the same MJX structure
 (`N_OBJ` = 2 object slots, `N_FIX` = 3 fixture slots, a drawer slot, one obstacle; unused
@@ -130,6 +131,9 @@ class State(NamedTuple):
     steps: () int32 control steps taken. layout: (F, 2) fixture positions, m.
     obstacle_free: () bool (obstacle parked out of reach).
     object_start: (N_OBJ, 3) object positions after settling, m.
+    obstacle_contacts: (5,) bool, what penetrated the obstacle in any physics substep of
+    the last control step, per `CONTACT_KINDS` (robot_contact: the sticky union of the
+    first three).
     """
 
     data: mjx.Data
@@ -151,6 +155,7 @@ class State(NamedTuple):
     layout: jax.Array
     obstacle_free: jax.Array
     object_start: jax.Array
+    obstacle_contacts: jax.Array
 
 
 # ----------------------------------------------------------------------------- indices
@@ -250,6 +255,7 @@ def reset(m: mjx.Model, p: Params, idx: Index, key: jax.Array, obstacle_free) ->
         layout=fix,
         obstacle_free=jnp.asarray(obstacle_free),
         object_start=d.xpos[jnp.asarray(idx.object_body)],
+        obstacle_contacts=jnp.zeros(len(CONTACT_KINDS), bool),
     )
 
 
@@ -358,13 +364,17 @@ def _step(m, p, idx: Index, cfg, n: int, state: State, action: jax.Array) -> Sta
     d = d.replace(qpos=qpos0, qvel=qvel0, mocap_pos=mocap, xfrc_applied=xfrc)
     v_arm = (q_new - q_old) / cfg.ctrl_dt
 
-    def substep(k, d):
+    def substep(k, carry):
+        d, seen = carry
         frac = k.astype(dtype) / n
         qpos = d.qpos.at[qadr].set(q_old + frac * (q_new - q_old)).at[fadr].set(fingers)
         qvel = d.qvel.at[dadr].set(v_arm).at[fdof].set(0.0)
-        return mjx.step(m, d.replace(qpos=qpos, qvel=qvel))
+        d = mjx.step(m, d.replace(qpos=qpos, qvel=qvel))
+        # Every substep's contacts: a link may brush the obstacle and leave within a step.
+        return d, seen | obstacle_contact_kinds(idx, d, attached)
 
-    d = jax.lax.fori_loop(0, n, substep, d)
+    seen = jnp.zeros(len(CONTACT_KINDS), bool)
+    d, seen = jax.lax.fori_loop(0, n, substep, (d, seen))
     qpos = d.qpos.at[qadr].set(q_new).at[fadr].set(fingers)
     qvel = d.qvel.at[dadr].set(0.0).at[fdof].set(0.0)
     d = _kin(m, d.replace(qpos=qpos, qvel=qvel, xfrc_applied=jnp.zeros_like(xfrc)))
@@ -382,7 +392,7 @@ def _step(m, p, idx: Index, cfg, n: int, state: State, action: jax.Array) -> Sta
     object_start = jnp.where(settling, d.xpos[obj_body], state.object_start)
     moved = jnp.sum(jnp.abs(obstacle_now - obstacle_start))
     collided_now = (moved > COLLISION_THRESHOLD) & ~state.obstacle_free & ~settling
-    contact = _robot_obstacle_contact(idx, d, attached)
+    contact = jnp.any(seen[:3])  # an arm geom or the held object
     first = jnp.where(collided_now & ~state.collided, steps, state.first_collision)
     new = state._replace(
         data=d,
@@ -398,6 +408,7 @@ def _step(m, p, idx: Index, cfg, n: int, state: State, action: jax.Array) -> Sta
         object_start=object_start,
         collided=state.collided | collided_now,
         robot_contact=state.robot_contact | contact,
+        obstacle_contacts=seen,
         first_collision=first,
         steps=steps,
     )
@@ -433,11 +444,6 @@ def obstacle_contact_kinds(idx: Index, d: mjx.Data, attached: jax.Array) -> jax.
     fixture = ~jnp.any(hits_arm, axis=1) & ~is_object & (other != idx.table_geom)
     kinds = jnp.stack([link, gripper, held, loose, fixture], axis=1)
     return jnp.any(touching[:, None] & kinds, axis=0)
-
-
-def _robot_obstacle_contact(idx: Index, d: mjx.Data, attached: jax.Array) -> jax.Array:
-    """Any penetrating contact between the obstacle and an arm geom or the held object."""
-    return jnp.any(obstacle_contact_kinds(idx, d, attached)[:3])
 
 
 def goal_satisfied(p: Params, idx: Index, state: State, g: int) -> jax.Array:
@@ -556,9 +562,10 @@ class Tabletop:
         return obstacle_spheres(self.params, self.index, state, num)
 
     def obstacle_contacts(self, state: State) -> jax.Array:
-        """(5,) bool: what penetrates the obstacle now, per `CONTACT_KINDS` (an arm link,
-        the gripper, the held object, another task object, a fixture)."""
-        return obstacle_contact_kinds(self.index, state.data, state.attached)
+        """(5,) bool: what penetrated the obstacle during the last control step (any of
+        its physics substeps), per `CONTACT_KINDS` (an arm link, the gripper, the held
+        object, another task object, a fixture)."""
+        return state.obstacle_contacts
 
     def success(self, state: State) -> jax.Array:
         return success(self.params, self.index, state)
