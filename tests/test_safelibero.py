@@ -52,6 +52,13 @@ def test_wilson_interval():
     lo, hi = sl.wilson(50, 100)
     assert math.isclose(lo, 0.4038, abs_tol=1e-4) and math.isclose(hi, 0.5962, abs_tol=1e-4)
     assert all(math.isnan(v) for v in sl.wilson(0, 0))
+    # The interval holds the proportion for every count (at k = 0 or n rounding used to
+    # put the near end a few ulps past it: a negative error bar in the figure).
+    for n in range(1, 201):
+        for k in range(n + 1):
+            lo, hi = sl.wilson(k, n)
+            assert 0.0 <= lo <= k / n <= hi <= 1.0, (k, n)
+    assert sl.wilson(0, 11)[0] == 0.0 and sl.wilson(6, 6)[1] == 1.0
 
 
 def test_jobs_and_scenario_selection():

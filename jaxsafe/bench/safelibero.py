@@ -491,7 +491,8 @@ def wilson(k: float, n: int, z: float = 1.96) -> tuple[float, float]:
     den = 1.0 + z * z / n
     centre = (p + z * z / (2 * n)) / den
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return (max(0.0, centre - half), min(1.0, centre + half))
+    # At k = 0 or n one end is p itself; rounding can put it a few ulps beyond p.
+    return (min(p, max(0.0, centre - half)), max(p, min(1.0, centre + half)))
 
 
 def _cell_row(method: str, cell: Job, ep: dict, i: int, seconds_per_chunk: float) -> dict:
