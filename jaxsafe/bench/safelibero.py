@@ -646,7 +646,7 @@ def table_md(rows: Sequence[dict], title: str, execute: int | None = None) -> st
             "",
             "Per cell (clearance: smallest over episodes, metres, to the obstacle's bounding "
             "spheres; correction: mean per chunk, normalised units; statuses of the executed "
-            "corrections SUCCESS/MAX_ITERS/INFEASIBLE/START_UNSAFE/NONFINITE_INPUT):",
+            f"corrections {_status_legend()}):",
             "",
             "| method | task | level | episodes | CAR | TSR | ETS | contact | clearance EE |"
             " clearance arm | correction | statuses | ms/chunk |",
@@ -669,6 +669,13 @@ def table_md(rows: Sequence[dict], title: str, execute: int | None = None) -> st
     return "\n".join(out)
 
 
+def _status_legend() -> str:
+    """The order of a row's status counts in the tables: "SUCCESS/MAX_ITERS/..."."""
+    from jaxsafe.solvers import Status
+
+    return "/".join(s.name for s in Status)
+
+
 def _collisions_md(rows: Sequence[dict]) -> list[str]:
     """The collided episodes of each cell by what touched the obstacle in the chunk in
     which it first moved, with that chunk's executed statuses (rows that record them)."""
@@ -683,8 +690,7 @@ def _collisions_md(rows: Sequence[dict]) -> list[str]:
         "Collisions: episodes whose obstacle moved, by what penetrated it during the chunk in "
         "which it first moved (an episode may count under several; 'earlier contact only': "
         "nothing then, something in an earlier chunk), and that chunk's executed statuses "
-        "(SUCCESS/MAX_ITERS/INFEASIBLE/START_UNSAFE/NONFINITE_INPUT; aegis: its per-action "
-        "filters):",
+        f"({_status_legend()}; aegis: its per-action filters):",
         "",
         "| method | task | level | collided | " + " | ".join(kinds) + " | statuses |",
         "| --- | --- | --- | --- | " + " | ".join("---" for _ in kinds) + " | --- |",
