@@ -6,7 +6,8 @@ Notation (single sample; batch with `jax.vmap`):
   state    the scene's state: an `mjx.Data` with kinematics and com_pos current, or whatever
                    the controller splits into (data, controller carry), e.g. the tabletop's
                    `State` (the data plus the controller's targets)
-  L        number of arm collision capsules (geoms: `arm_geoms`)
+  L        number of arm collision capsules (geoms: `arm_geoms`), plus C capsules of what
+           the arm carries where the controller reports them (`KinematicArm.carried`)
 
 `MJXPredictor` knows no scene. A scene hands it its MJX model's array leaves, the static
 indices its controller reads (with `tcp_site`, the site whose positions are predicted), the
@@ -66,6 +67,11 @@ class KinematicArm(Protocol):
         (e.g. its targets) of a scene state, or of a bare `mjx.Data`.
       step(m, d, index, carry, action) -> (qpos (nq,), carry): one control step.
       finish(state, d, carry) -> the scene state with the new data and carry (`advance`).
+    Optional:
+      carried(m, index, state, d) -> (a (C, 3), b (C, 3), radii (C,)): capsules enclosing
+        what the arm holds in `state` (the chunk's start), placed at the arm's pose in
+        `d`, metres; a capsule with nothing to enclose is a point at the TCP with radius
+        0 (inside the end-effector ellipsoid, so its barrier never binds first).
     """
 
     action_dim: int
@@ -91,6 +97,8 @@ class MJXPredictor:
       controller: a `KinematicArm` (static). arm_geoms: geom ids of the L capsules (static).
       normalizer: maps the chunk to the controller's actions first.
       links: return an `ArmTrajectory` (site and capsules) instead of site positions.
+      carried: with `links`, append the capsules of what the arm holds (the controller's
+        `carried`, if it has one): a held object is guarded like a link. Static.
 
     A scene builds it (the tabletop: `env.predictor()`, or `MJXPredictor.from_env(env)`).
     """
@@ -103,6 +111,7 @@ class MJXPredictor:
     arm_geoms: tuple[int, ...]
     normalizer: Any = IdentityNormalizer()
     links: bool = False
+    carried: bool = True
 
     @classmethod
     def from_env(cls, env: Any, links: bool = False, normalizer: Any = None) -> "MJXPredictor":
@@ -119,6 +128,9 @@ class MJXPredictor:
 
     def with_links(self, links: bool = True) -> "MJXPredictor":
         return dataclasses.replace(self, links=links)
+
+    def with_carried(self, carried: bool = True) -> "MJXPredictor":
+        return dataclasses.replace(self, carried=carried)
 
     def __call__(self, actions: jax.Array, state: Any) -> jax.Array | ArmTrajectory:
         # MJX broadcasts implicitly across ranks; allow it here whatever the caller's rule.
@@ -153,25 +165,35 @@ class MJXPredictor:
     def _rollout(self, actions: jax.Array, state: Any) -> jax.Array | ArmTrajectory:
         site = self.index.tcp_site
 
+        carried = self._carries()
+
         def observe(m, d):
             tcp = d.site_xpos[site]
             if not self.links:
                 return tcp
-            a, b, _ = link_capsules(d, self.arm_geoms, m.geom_size)
-            return tcp, a, b
+            a, b, r = link_capsules(d, self.arm_geoms, m.geom_size)
+            if carried:
+                ca, cb, cr = self.controller.carried(m, self.index, state, d)
+                a, b, r = (jnp.concatenate([x, y]) for x, y in ((a, ca), (b, cb), (r, cr)))
+            return tcp, a, b, r
 
         m, d, _, outs = self._scan(actions, state, observe)
         first = observe(m, d)
-        stacked = jax.tree.map(lambda f, o: jnp.concatenate([f[None], o], axis=0), first, outs)
         if not self.links:
-            return stacked
-        tcp, a, b = stacked
-        radii = m.geom_size[jnp.asarray(self.arm_geoms), 0]
+            return jnp.concatenate([first[None], outs], axis=0)
+        # Radii are the start's (what is held does not change within the prediction).
+        radii = first[3]
+        tcp, a, b = (
+            jnp.concatenate([f[None], o], axis=0) for f, o in zip(first[:3], outs[:3], strict=True)
+        )
         return ArmTrajectory(ee=tcp, seg_a=a, seg_b=b, radii=radii)
+
+    def _carries(self) -> bool:
+        return self.links and self.carried and hasattr(self.controller, "carried")
 
 
 jax.tree_util.register_dataclass(
     MJXPredictor,
     data_fields=["model_arrays", "normalizer"],
-    meta_fields=["index", "controller", "arm_geoms", "links"],
+    meta_fields=["index", "controller", "arm_geoms", "links", "carried"],
 )

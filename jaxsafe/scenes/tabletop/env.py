@@ -570,16 +570,20 @@ class Tabletop:
     def success(self, state: State) -> jax.Array:
         return success(self.params, self.index, state)
 
-    def predictor(self, links: bool = False, normalizer=None) -> mjx_dynamics.MJXPredictor:
+    def predictor(
+        self, links: bool = False, normalizer=None, carried: bool = True
+    ) -> mjx_dynamics.MJXPredictor:
         """The MJX predictor of this scenario's arm (TCP positions, or with `links` the
-        TCP and the arm's capsules); `normalizer` maps a chunk to the (7,) actions first."""
+        TCP and the arm's capsules, and with `carried` also a capsule enclosing the held
+        object, `PandaArm.carried`); `normalizer` maps a chunk to the (7,) actions first."""
         return mjx_dynamics.MJXPredictor(
             model_arrays=self.model_arrays,
             index=self.index.arm,
-            controller=PandaArm(self.controller),
+            controller=PandaArm(self.controller, self.index.object_geom),
             arm_geoms=self.index.arm_geoms,
             normalizer=normalizer or IdentityNormalizer(),
             links=links,
+            carried=carried,
         )
 
 
@@ -587,9 +591,15 @@ class Tabletop:
 class PandaArm:
     """The tabletop's kinematic Panda as `MJXPredictor` rolls it out (a `KinematicArm`):
     the arm update of `step` (`controller.ik_step`, then kinematics), with the controller's
-    position and orientation targets as its carry. Static (hashable)."""
+    position and orientation targets as its carry. Static (hashable).
+
+    Attributes:
+      config: the controller's configuration.
+      object_geoms: the task objects' collision boxes (`Index.object_geom`), for `carried`.
+    """
 
     config: ctl.ControllerConfig
+    object_geoms: tuple[int, ...] = ()
     action_dim = 7
 
     def model(self, arrays: dict) -> mjx.Model:
@@ -606,6 +616,32 @@ class PandaArm:
 
     def finish(self, state: State, d: mjx.Data, carry) -> State:
         return state._replace(data=d, target_pos=carry[0], target_rot=carry[1])
+
+    def carried(self, m: mjx.Model, arm: ctl.ArmIndex, state, d: mjx.Data):
+        """The capsule enclosing the object held in `state`, at the TCP pose in `d`:
+        ((1, 3), (1, 3), (1,)), metres.
+
+        The held box (half-sizes h, the object's collision geom) rides with the TCP at
+        its grasp-time relative pose (`State.attach_pos`, `attach_rot`), as `step` moves
+        it. The capsule runs along the box's longest axis k over +-h_k with radius
+        sqrt(|h|^2 - h_k^2): every point of the box is within that radius of the segment,
+        so the capsule encloses it (the bowl, h = (0.055, 0.055, 0.022): radius 0.059 m).
+        With nothing held (or the drawer, or a bare `mjx.Data` state) it is the TCP with
+        radius 0.
+        """
+        tcp, rot = d.site_xpos[arm.tcp_site], d.site_xmat[arm.tcp_site]
+        if isinstance(state, mjx.Data) or not self.object_geoms:
+            return tcp[None], tcp[None], jnp.zeros((1,), tcp.dtype)
+        holding = (state.attached >= 0) & (state.attached < N_OBJ)
+        held = jnp.clip(state.attached, 0, N_OBJ - 1)
+        half = m.geom_size[jnp.asarray(self.object_geoms)][held].astype(tcp.dtype)
+        centre = tcp + rot @ state.attach_pos
+        k = jnp.argmax(half)
+        axis = (rot @ state.attach_rot)[:, k]
+        a, b = centre - half[k] * axis, centre + half[k] * axis
+        radius = jnp.sqrt(jnp.maximum(jnp.sum(half * half) - half[k] ** 2, 0.0))
+        a, b = jnp.where(holding, a, tcp), jnp.where(holding, b, tcp)
+        return a[None], b[None], jnp.where(holding, radius, 0.0)[None]
 
 
 # Model fields that differ between scenarios (sizes, masses, layout defaults). Everything
