@@ -151,14 +151,15 @@ def test_predictor_with_links(env, state0):
     predict = jax.jit(MJXPredictor.from_env(env, links=True))
     traj = predict(_chunk(4), state0)
     assert isinstance(traj, ArmTrajectory)
-    # The arm's 10 capsules and the held object's (nothing is held: the TCP, radius 0).
-    assert traj.seg_a.shape == (11, 11, 3) and traj.radii.shape == (11,)
+    # The arm's 10 capsules and the held object's two (nothing is held: the TCP, radius 0).
+    assert traj.seg_a.shape == (11, 12, 3) and traj.radii.shape == (12,)
     np.testing.assert_allclose(
         traj.radii[:10], [c[3] for c in scenes.panda.ARM_CAPSULES], rtol=1e-6
     )
-    assert float(traj.radii[10]) == 0.0
-    np.testing.assert_array_equal(traj.seg_a[:, 10], traj.ee)
-    np.testing.assert_array_equal(traj.seg_b[:, 10], traj.ee)
+    np.testing.assert_array_equal(traj.radii[10:], [0.0, 0.0])
+    for c in (10, 11):
+        np.testing.assert_array_equal(traj.seg_a[:, c], traj.ee)
+        np.testing.assert_array_equal(traj.seg_b[:, c], traj.ee)
     # Capsule end points are rigid in their link: the length of each segment is constant.
     lengths = jnp.linalg.norm(traj.seg_b - traj.seg_a, axis=-1)
     np.testing.assert_allclose(lengths, jnp.broadcast_to(lengths[0], lengths.shape), atol=1e-5)
@@ -167,7 +168,7 @@ def test_predictor_with_links(env, state0):
     res = jaxsafe.barriers.residuals_from_barriers(
         jaxsafe.barrier_values(traj, obstacles, cfg), cfg.gamma, "trajectory"
     )
-    assert res.shape == (10, 12 * obstacles.num)
+    assert res.shape == (10, 13 * obstacles.num)
     assert np.all(np.isfinite(np.asarray(res)))
     # The arm is above the table, the obstacle on it: the lowest capsule point is higher
     # than the hand's, so every barrier is positive at home.
@@ -205,28 +206,37 @@ def test_predictor_guards_the_held_object(env, state0, seed):
     actions = _chunk(seed).at[:, 6].set(1.0)  # gripper closing: it stays held
     traj = jax.jit(MJXPredictor.from_env(env, links=True))(actions, state)
     half = np.asarray(env.model_arrays["geom_size"])[env.index.object_geom[0]].astype(np.float64)
-    k = int(np.argmax(half))
-    radius = np.sqrt(np.sum(half**2) - half[k] ** 2)
-    assert float(traj.radii[10]) == pytest.approx(radius, rel=1e-6)
-    # The executed scene carries the object the same way: its pose after every step is
-    # the capsule's centre and axis (at t = 0 the box sits where it lay; the scene moves
-    # it onto the TCP in its first step). The TCP agrees to 5e-6 m (above); the object sits
-    # <= 0.11 m from it, so the hand's float32 rotation error adds about 1e-6 m.
+    order = np.argsort(-half, kind="stable")
+    h = half[order]
+    radius = np.hypot(h[1] / 2, h[2])
+    np.testing.assert_allclose(traj.radii[10:], [radius, radius], rtol=1e-6)
+    # Points of the box in its own frame: uniform draws, its corners, and the mid-plane
+    # edges (the points farthest from both segments, exactly `radius` away).
+    grid = np.array(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 1])).reshape(3, -1).T
+    box = np.concatenate([rng.uniform(-1, 1, (500, 3)), grid[:, np.argsort(order)]]) * half
+    # The executed scene carries the object the same way: its pose after every step
+    # gives the capsules' centre and axes (at t = 0 the box sits where it lay; the scene
+    # moves it onto the TCP in its first step). The TCP agrees to 5e-6 m (above); the
+    # object sits <= 0.11 m from it, so the hand's float32 rotation error adds ~1e-6 m.
     qadr = env.index.object_qadr[0]
     s = state
     for t in range(1, actions.shape[0] + 1):
         s = env.step(s, actions[t - 1])
         pos = np.asarray(s.data.qpos[qadr : qadr + 3], np.float64)
         rot = _quat_to_mat(s.data.qpos[qadr + 3 : qadr + 7])
-        a, b = np.asarray(traj.seg_a[t, 10], np.float64), np.asarray(traj.seg_b[t, 10])
-        np.testing.assert_allclose((a + b) / 2, pos, atol=1e-5)
-        np.testing.assert_allclose((b - a) / 2, half[k] * rot[:, k], atol=1e-5)
-        # Every corner of the box (its farthest points from the axis, exactly `radius`
-        # away) is within the capsule, to the two poses' 1e-5 m agreement above.
-        signs = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T
-        for corner in pos + (signs * half) @ rot.T:
-            u = np.clip(np.dot(corner - a, b - a) / np.dot(b - a, b - a), 0.0, 1.0)
-            assert np.linalg.norm(corner - (a + u * (b - a))) <= radius + 2e-5
+        a = np.asarray(traj.seg_a[t, 10:], np.float64)
+        b = np.asarray(traj.seg_b[t, 10:], np.float64)
+        np.testing.assert_allclose((a + b).mean(axis=0) / 2, pos, atol=1e-5)
+        np.testing.assert_allclose((b - a) / 2, [h[0] * rot[:, order[0]]] * 2, atol=1e-5)
+        np.testing.assert_allclose(b[0] - b[1], h[1] * rot[:, order[1]], atol=1e-5)
+        # Every point of the box is within one of the capsules, to that 1e-5 m agreement.
+        points = pos + box @ rot.T
+        ab = b - a
+        u = np.clip(np.einsum("pcj,cj->pc", points[:, None] - a[None], ab) / np.sum(ab**2, 1), 0, 1)
+        gap = np.linalg.norm(points[:, None] - (a[None] + u[..., None] * ab[None]), axis=-1)
+        nearest = np.min(gap, axis=1)
+        assert np.max(nearest) <= radius + 2e-5
+        assert np.max(nearest) >= radius - 2e-5  # and no larger than it must be
     # Switched off, the prediction holds the arm's capsules only: the same arm path, to
     # the rounding of another compiled program (a few float32 ulps of 0.6 m over 10 steps).
     arm_only = jax.jit(MJXPredictor.from_env(env, links=True).with_carried(False))(actions, state)
@@ -253,7 +263,7 @@ def test_gradients_through_rollout_match_finite_differences(env, state0, x64):
     state = _to64(state0)
     obstacles = _to64(env.obstacle_spheres(state0))
     cfg = jaxsafe.SafetyConfig(d_safe=0.01, gamma=0.5)
-    weights = jnp.linspace(0.5, 1.5, 3 * 12 * obstacles.num).reshape(3, -1)
+    weights = jnp.linspace(0.5, 1.5, 3 * 13 * obstacles.num).reshape(3, -1)
 
     def loss(actions):
         res = jaxsafe.cbf_residuals(actions, state, obstacles, cfg, pred)
