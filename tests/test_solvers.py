@@ -923,3 +923,47 @@ def test_linearized_solves_a_nonlinear_predictor_as_slsqp_does(x64):
         else:
             assert not ref_ok, (i, int(status[i]))
     assert solved >= 8 and farther <= 1
+
+
+def test_linearized_rounds_take_the_fallbacks_switch(x64):
+    # The sequential linearisation runs its fallbacks inside its rounds, on its model, so
+    # `polish` must reach those inner solves: off (the sampler's guidance steps), no
+    # fallback runs anywhere; per lane, a traced switch gives each lane the answer its
+    # switch names. A chunk whose start is inside a margin runs its rounds without them
+    # whatever the switch (no fallback can make its chain hold). The inner augmented
+    # Lagrangian gets 1 outer iteration, so that its fallbacks have work to do.
+    pred = _PlanarTwoJointArm()
+    config = jaxsafe.SafetyConfig(gamma=0.5, d_safe=0.01)
+    method = jaxsafe.solvers.Linearized(inner=jaxsafe.solvers.AugLag(max_iters=1))
+    rng = np.random.default_rng(3)
+    n = 16
+    p0 = np.stack([rng.uniform(-0.5, 0.5, n), rng.uniform(0.5, 1.5, n), np.zeros(n)], 1)
+    actions = rng.normal(0.0, 0.7, (n, 10, 7))
+    actions[:, :, 0] += 1.0
+    path = np.asarray(jax.vmap(pred)(jnp.asarray(actions), jnp.asarray(p0)))
+    centers = (path[:, 6] + rng.normal(0.0, 0.01, (n, 3))) * np.asarray([1.0, 1.0, 0.0])
+    centers[:3] = path[:3, 0] * np.asarray([1.0, 1.0, 0.0])  # three starts inside a margin
+    radii = np.full((n, 1), 0.02)
+
+    @jax.jit
+    @jax.vmap
+    def solve(a, p, c, r, on):
+        return jaxsafe.correct(
+            a, p, jaxsafe.Spheres(c[None], r), config, pred, method=method, polish=on
+        )
+
+    args = tuple(map(jnp.asarray, (actions, p0, centers, radii)))
+    bare, polished = solve(*args, jnp.zeros(n, bool)), solve(*args, jnp.ones(n, bool))
+    bare_status, status = np.asarray(bare.status), np.asarray(polished.status)
+    assert np.all(bare_status[:3] == Status.START_UNSAFE)
+    assert np.all(status[:3] == Status.START_UNSAFE)
+    np.testing.assert_array_equal(np.asarray(polished.delta)[:3], np.asarray(bare.delta)[:3])
+    # The switch reaches the rounds: their fallbacks converge chunks the bare rounds leave.
+    assert np.sum(bare_status[3:] != Status.SUCCESS) >= 3
+    assert np.sum(status[3:] == Status.SUCCESS) > np.sum(bare_status[3:] == Status.SUCCESS)
+    on = np.arange(n) % 2 == 0
+    switched = solve(*args, jnp.asarray(on))
+    for field in ("delta", "status", "iterations", "max_violation"):
+        got, want_on, want_off = (np.asarray(getattr(c, field)) for c in (switched, polished, bare))
+        lanes = on.reshape((-1,) + (1,) * (got.ndim - 1))
+        np.testing.assert_array_equal(got, np.where(lanes, want_on, want_off))

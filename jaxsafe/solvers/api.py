@@ -274,8 +274,11 @@ def _solve_at_full_precision(
         pick = lambda new, old: jnp.where(better, new, old)  # noqa: E731
         return pick(d2, delta), pick(l2, lam), iters + it2, pick(v2, viol), pick(k2, kkt)
 
-    def primary(p, pred, z0, reg):
-        out = solver(p, pred, opts, z0[0], z0[1], tol, feas_tol, reg)
+    def primary(p, pred, z0, reg, on):
+        if on_model:  # its fallbacks run inside, on its model: they take the switch
+            out = solver(p, pred, opts, z0[0], z0[1], tol, feas_tol, reg, polish_on=on > 0)
+        else:
+            out = solver(p, pred, opts, z0[0], z0[1], tol, feas_tol, reg)
         if opts.method.measures_itself:
             return out
         return out + _measures(p, pred, opts.mode, out[0], out[1])
@@ -337,7 +340,7 @@ def _solve_at_full_precision(
         p = problem.Problem(*args[:-1])
         pred = rebuild(p.predictor_leaves)
         reg, on = args[-1]
-        out = primary(p, pred, z0, reg)
+        out = primary(p, pred, z0, reg, on if opts.polish else jnp.zeros_like(on))
         if opts.polish and opts.diff != "unrolled":
             ok = (out[3] <= feas_tol) & (out[4] <= tol)
             out = fallback(~ok & (on > 0), tuple(out), tuple(args[:-1]))

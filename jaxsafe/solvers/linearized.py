@@ -134,13 +134,21 @@ def solver(correct):
     return functools.partial(solve, correct)
 
 
-def solve(correct, prob, predictor, opts, delta0, lam0, tol, feas_tol, reg):
+def solve(correct, prob, predictor, opts, delta0, lam0, tol, feas_tol, reg, polish_on=True):
     """Rounds of (linearise at a + delta, test, solve on the model, step); -> (delta, lam,
     linearisations, violation, KKT residual) at the last point linearised, which is the
     answer: `opts.max_iters` linearisations, the last of which only measures. The step to
     the model's answer is scaled by backtracking on the true predictor's l1 merit
     1/2 ||x||^2 + mu sum(g^-), as SQP's, except where the full step is feasible: a full
     step may cycle where the predictor bends within the correction.
+
+    `polish_on` (bool, may be traced) is `correct`'s switch of the fallbacks, which this
+    method runs inside each round on its model: off (the sampler's guidance steps), the
+    rounds solve their models without them. A chunk whose start is inside a margin
+    (START_UNSAFE: the chain's first row cannot hold, so the model's problem has no
+    feasible point whenever the margin is deeper than one step can leave) runs its few
+    rounds without them too: they would spend their whole budgets on it, and under vmap
+    every other chunk of the batch would wait for them.
     """
     del reg
     hc = delta0.shape[0] if opts.mode == "trajectory" else 1
@@ -160,7 +168,8 @@ def solve(correct, prob, predictor, opts, delta0, lam0, tol, feas_tol, reg):
         measured = (delta, state.lam, viol, kkt)
         # B_0 does not depend on the actions: a start inside a margin stays so.
         b0 = barriers.barrier_values(model.values, prob.obstacles, prob.config)[0]
-        stop = ok | (jnp.any(b0 < 0) & (state.k >= opts.method.unsafe_start_rounds - 1))
+        unsafe_start = jnp.any(b0 < 0)
+        stop = ok | (unsafe_start & (state.k >= opts.method.unsafe_start_rounds - 1))
         zero = jnp.zeros((), delta.dtype)
         start = problem.Correction(
             actions=prob.actions,
@@ -182,7 +191,7 @@ def solve(correct, prob, predictor, opts, delta0, lam0, tol, feas_tol, reg):
             method=opts.method.inner,
             init=start,
             action_bound=prob.bound,
-            polish=True,
+            polish=jnp.asarray(polish_on) & ~unsafe_start,
             tol=tol,
             feas_tol=feas_tol,
         )
