@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import jax.test_util
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 import jaxsafe
 import jaxsafe.scenes as scenes
@@ -175,29 +176,12 @@ def test_predictor_with_links(env, state0):
     assert float(jnp.min(jaxsafe.barrier_values(traj, obstacles, cfg)[0])) > 0
 
 
-def _random_rotation(rng):
-    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
-    q = q * np.sign(np.diag(r))[None, :]
-    return q if np.linalg.det(q) > 0 else -q
-
-
-def _quat_to_mat(q):
-    w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
 @pytest.mark.parametrize("seed", [6, 7])
 def test_predictor_guards_the_held_object(env, state0, seed):
     # A random grasp: object 0 held at a random offset and orientation in the TCP frame.
     rng = np.random.default_rng(seed)
     rel_pos = rng.uniform(-0.05, 0.05, 3) + np.array([0.0, 0.0, -0.05])
-    rel_rot = _random_rotation(rng)
+    rel_rot = Rotation.random(random_state=rng).as_matrix()
     state = state0._replace(
         attached=jnp.asarray(0, jnp.int32),
         attach_pos=jnp.asarray(rel_pos, jnp.float32),
@@ -223,7 +207,8 @@ def test_predictor_guards_the_held_object(env, state0, seed):
     for t in range(1, actions.shape[0] + 1):
         s = env.step(s, actions[t - 1])
         pos = np.asarray(s.data.qpos[qadr : qadr + 3], np.float64)
-        rot = _quat_to_mat(s.data.qpos[qadr + 3 : qadr + 7])
+        wxyz = np.asarray(s.data.qpos[qadr + 3 : qadr + 7], np.float64)  # MuJoCo: w first
+        rot = Rotation.from_quat(np.roll(wxyz, -1)).as_matrix()
         a = np.asarray(traj.seg_a[t, 10:], np.float64)
         b = np.asarray(traj.seg_b[t, 10:], np.float64)
         np.testing.assert_allclose((a + b).mean(axis=0) / 2, pos, atol=1e-5)

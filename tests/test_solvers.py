@@ -862,6 +862,18 @@ class _PlanarTwoJointArm:
         return jnp.stack([x, y, z], axis=1)
 
 
+def _planar_arm_chunks(pred, seed, n=16):
+    """n random chunks of the planar arm with a sphere centre on each one's own path (at
+    step 6, jittered by 1 cm, in the plane): (actions, p0, centers) as numpy arrays."""
+    rng = np.random.default_rng(seed)
+    p0 = np.stack([rng.uniform(-0.5, 0.5, n), rng.uniform(0.5, 1.5, n), np.zeros(n)], 1)
+    actions = rng.normal(0.0, 0.7, (n, 10, 7))
+    actions[:, :, 0] += 1.0
+    path = np.asarray(jax.vmap(pred)(jnp.asarray(actions), jnp.asarray(p0)))
+    centers = (path[:, 6] + rng.normal(0.0, 0.01, (n, 3))) * np.asarray([1.0, 1.0, 0.0])
+    return actions, p0, centers, path
+
+
 def test_linearized_solves_a_nonlinear_predictor_as_slsqp_does(x64):
     # Random chunks of the planar arm, each aimed through a sphere placed on its own path:
     # every chunk the sequential linearisation reports SUCCESS is feasible on the true
@@ -874,13 +886,8 @@ def test_linearized_solves_a_nonlinear_predictor_as_slsqp_does(x64):
 
     pred = _PlanarTwoJointArm()
     config = jaxsafe.SafetyConfig(gamma=0.5, d_safe=0.01)
-    rng = np.random.default_rng(0)
     n = 16
-    p0 = np.stack([rng.uniform(-0.5, 0.5, n), rng.uniform(0.5, 1.5, n), np.zeros(n)], 1)
-    actions = rng.normal(0.0, 0.7, (n, 10, 7))
-    actions[:, :, 0] += 1.0
-    path = np.asarray(jax.vmap(pred)(jnp.asarray(actions), jnp.asarray(p0)))
-    centers = (path[:, 6] + rng.normal(0.0, 0.01, (n, 3))) * np.asarray([1.0, 1.0, 0.0])
+    actions, p0, centers, _ = _planar_arm_chunks(pred, 0, n)
     radii = np.full((n, 1), 0.02)
 
     def one(a, p, c, r):
@@ -935,13 +942,8 @@ def test_linearized_rounds_take_the_fallbacks_switch(x64):
     pred = _PlanarTwoJointArm()
     config = jaxsafe.SafetyConfig(gamma=0.5, d_safe=0.01)
     method = jaxsafe.solvers.Linearized(inner=jaxsafe.solvers.AugLag(max_iters=1))
-    rng = np.random.default_rng(3)
     n = 16
-    p0 = np.stack([rng.uniform(-0.5, 0.5, n), rng.uniform(0.5, 1.5, n), np.zeros(n)], 1)
-    actions = rng.normal(0.0, 0.7, (n, 10, 7))
-    actions[:, :, 0] += 1.0
-    path = np.asarray(jax.vmap(pred)(jnp.asarray(actions), jnp.asarray(p0)))
-    centers = (path[:, 6] + rng.normal(0.0, 0.01, (n, 3))) * np.asarray([1.0, 1.0, 0.0])
+    actions, p0, centers, path = _planar_arm_chunks(pred, 3, n)
     centers[:3] = path[:3, 0] * np.asarray([1.0, 1.0, 0.0])  # three starts inside a margin
     radii = np.full((n, 1), 0.02)
 
