@@ -9,7 +9,8 @@
 # status (print what the results file has). A method step runs that method's 32
 # scenarios (and for none/trajectory the 16 obstacle-free tasks) x 50 episodes, one pool
 # per suite (`--group suite`: the results are written after each suite, so a step that
-# runs out of time keeps its finished suites), with `--resume`: cells the results file
+# runs out of time keeps its finished suites; trajectory_arm, whose chunks take seconds,
+# runs one pool per cell, `--group scenario`), with `--resume`: cells the results file
 # already has are skipped, so calling a step again continues it. LIMIT_S (default 420)
 # bounds the benchmark itself; the wheels' install has its own 120 s.
 #
@@ -55,8 +56,12 @@ case "$step" in
       2>&1 | grep -v warp | tail -40
     files=(safelibero_mjx_smoke.json safelibero_mjx_smoke.md safelibero_mjx_smoke.png)
     ;;
-  none | aegis | posthoc_trajectory | trajectory | trajectory_arm)
+  none | aegis | posthoc_trajectory | trajectory)
     run "$step" 8
+    files=(safelibero_mjx.json safelibero_mjx.md safelibero_mjx.png)
+    ;;
+  trajectory_arm)
+    run "$step" 8 --group scenario
     files=(safelibero_mjx.json safelibero_mjx.md safelibero_mjx.png)
     ;;
   none_e5 | trajectory_e5)

@@ -104,6 +104,44 @@ def test_resume_skips_finished_cells():
     assert rows == done and timings == {} and calls == []  # nothing left to run
 
 
+def test_scenario_groups_run_and_write_one_pool_per_cell(monkeypatch):
+    pools = []
+
+    def fake_run_cells(policy, cells, episodes, protocol, **kw):
+        pools.append([(m, c.scenario, c.obstacle_free) for m, c in cells])
+        return {"seconds": 1.0, "pool": {}}
+
+    def fake_summarize(cells, result, protocol):
+        return [{"method": m, "scenario": c.scenario, "free": c.obstacle_free} for m, c in cells]
+
+    monkeypatch.setattr(sl, "run_cells", fake_run_cells)
+    monkeypatch.setattr(sl, "summarize", fake_summarize)
+    written = []
+    scen = ["spatial_1_level_II", "goal_2_level_I"]
+    rows, timings = sl.run(
+        None,
+        ("none", "aegis"),
+        scen,
+        1,
+        sl.Protocol(step_limit=4),
+        free_tasks=["spatial_1"],
+        group="scenario",
+        on_method=lambda r, t: written.append(len(r)),
+    )
+    cells = [
+        (m, c.scenario, c.obstacle_free)
+        for m in ("none", "aegis")
+        for c in sl.jobs(m, scen, ["spatial_1"])
+    ]
+    assert pools == [[c] for c in cells]  # one pool per cell, in the jobs' order
+    assert written == list(range(1, len(cells) + 1))  # the file is written after each cell
+    assert sorted(timings) == sorted(
+        f"{m}/execute_8/{s}" + ("/obstacle_free" if f else "") for m, s, f in cells
+    )
+    with pytest.raises(ValueError, match="scenario"):
+        sl.run(None, ("none",), scen, 1, group="world")
+
+
 def test_bench_cli_parses_the_options():
     parser = argparse.ArgumentParser()
     sl.add_arguments(parser)

@@ -794,7 +794,9 @@ def run(
     one compilation; its time per chunk is not a method's). `group="suite"` splits each
     method into one pool per suite (results written per suite; equal-sized pools of a
     method trace the same program, which JAX's persistent compilation cache, if enabled,
-    compiles once).
+    compiles once). `group="scenario"` runs one pool per cell (written per cell; for
+    methods whose chunks take seconds, such as trajectory_arm on the GPU, so that a run
+    stopped at a time limit keeps every finished cell).
 
     Cells whose row is in `done` (same method, scenario, setting, execute, episodes, seed
     and step limit) are skipped (resume). After each pool, `on_method(rows, timings)`
@@ -822,12 +824,14 @@ def run(
             not in have  # fmt: skip
         ]
 
-    if group not in ("method", "suite"):
-        raise ValueError(f"group must be 'method' or 'suite'; got {group!r}")
+    if group not in ("method", "suite", "scenario"):
+        raise ValueError(f"group must be 'method', 'suite' or 'scenario'; got {group!r}")
     if fused:
         groups = [[c for m in methods for c in todo(m)]]
     elif group == "suite":
         groups = [[c for c in todo(m) if c[1].suite == s] for m in methods for s in SUITES]
+    elif group == "scenario":
+        groups = [[c] for m in methods for c in todo(m)]
     else:
         groups = [todo(m) for m in methods]
     timings: dict = {}
@@ -839,8 +843,12 @@ def run(
             policy, cells, episodes, protocol, progress=progress, desc=f"{names} episodes"
         )
         rows += summarize(cells, result, protocol)
-        suites = "+".join(dict.fromkeys(c.suite for _, c in cells))
-        timings[f"{names}/execute_{protocol.execute}/{suites}"] = {
+        if group == "scenario":
+            ((_, cell),) = cells
+            where = cell.scenario + ("/obstacle_free" if cell.obstacle_free else "")
+        else:
+            where = "+".join(dict.fromkeys(c.suite for _, c in cells))
+        timings[f"{names}/execute_{protocol.execute}/{where}"] = {
             "seconds": result["seconds"],
             "episodes": len(cells) * episodes,
             "cells": len(cells),
@@ -901,9 +909,10 @@ def add_arguments(parser: Any) -> None:
     )
     parser.add_argument(
         "--group",
-        choices=("method", "suite"),
+        choices=("method", "suite", "scenario"),
         default="method",
-        help="one pool per method (default) or per method and suite (written per suite)",
+        help="one pool per method (default), per method and suite (written per suite) or "
+        "per cell (written per cell)",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
