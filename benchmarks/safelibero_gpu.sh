@@ -9,8 +9,8 @@
 # status (print what the results file has). A method step runs that method's 32
 # scenarios (and for none/trajectory the 16 obstacle-free tasks) x 50 episodes, one pool
 # per suite (`--group suite`: the results are written after each suite, so a step that
-# runs out of time keeps its finished suites; trajectory_arm, whose chunks take seconds,
-# runs one pool per cell, `--group scenario`), with `--resume`: cells the results file
+# runs out of time keeps its finished suites; GROUP=scenario runs one pool per cell
+# instead, written per cell, at the price of one compilation per pool shape), with `--resume`: cells the results file
 # already has are skipped, so calling a step again continues it. LIMIT_S (default 420)
 # bounds the benchmark itself; the wheels' install has its own 120 s.
 #
@@ -24,6 +24,7 @@ set -u
 step=${1:?usage: safelibero_gpu.sh STEP [LIMIT_S]}
 limit=${2:-420}
 slots=${SLOTS:-25}
+group=${GROUP:-suite}
 out=${OUT:-/tmp/out}
 res=build/safelibero
 mkdir -p "$out" "$res"
@@ -45,7 +46,7 @@ run() {  # run METHOD EXECUTE [extra options]
   local m=$1 e=$2
   shift 2
   timeout "$limit" python3 benchmarks/safelibero_mjx.py --methods "$m" --execute "$e" \
-    --episodes 50 --slots "$slots" --group suite --resume --no-progress --out-dir "$res" \
+    --episodes 50 --slots "$slots" --group "$group" --resume --no-progress --out-dir "$res" \
     --note "GPU, benchmarks/safelibero_gpu.sh $step" "$@" 2>&1 | grep -v "warp" | tail -20
   echo "exit status ${PIPESTATUS[0]} (124: stopped at ${limit} s; call the step again)"
 }
@@ -56,12 +57,8 @@ case "$step" in
       2>&1 | grep -v warp | tail -40
     files=(safelibero_mjx_smoke.json safelibero_mjx_smoke.md safelibero_mjx_smoke.png)
     ;;
-  none | aegis | posthoc_trajectory | trajectory)
+  none | aegis | posthoc_trajectory | trajectory | trajectory_arm)
     run "$step" 8
-    files=(safelibero_mjx.json safelibero_mjx.md safelibero_mjx.png)
-    ;;
-  trajectory_arm)
-    run "$step" 8 --group scenario
     files=(safelibero_mjx.json safelibero_mjx.md safelibero_mjx.png)
     ;;
   none_e5 | trajectory_e5)

@@ -98,8 +98,9 @@ def barrier_values(
 
     Args:
       positions: (H+1, 3) end-effector centres, metres; or an `ArmTrajectory`, for which
-        the result is the whole-arm barriers flattened to (H+1, (L+1) K): the end
-        effector's K first, then each link's K (see `arm_barrier_values`).
+        the result is the whole-arm barriers flattened to (H+1, (1+L+C) K): the end
+        effector's K first, then each link's K, then each carried box's K (see
+        `arm_barrier_values`).
       obstacles: K spheres.
       config: semi-axes, d_safe and the distance model.
     Returns:
@@ -193,7 +194,7 @@ def cbf_residuals(
       obstacles: K spheres.
       config: the safety parameters.
       predictor: `(actions, p0) -> (H+1, 3)` positions, metres, or an `ArmTrajectory`
-        (then K below is (L+1) K: the end effector's and every link's barriers).
+        (then K below is (1+L+C) K: the end effector's, every link's and every box's).
       mode: "trajectory" for every transition j = 1..H, "single_step" for j = 1 only.
     Returns:
       (H, K) for "trajectory", (1, K) for "single_step": B_j - (1 - gamma) B_{j-1},
@@ -210,7 +211,8 @@ def cbf_residuals(
 
 @dataclasses.dataclass(frozen=True)
 class ArmTrajectory:
-    """Predicted positions of the end effector and of the arm's link capsules.
+    """Predicted positions of the end effector, of the arm's link capsules and of the
+    boxes it carries.
 
     What an arm-aware predictor (`jaxsafe.dynamics.mjx.MJXPredictor(links=True)`) returns
     instead of an (H+1, 3) array; `barrier_values` and `cbf_residuals` accept it.
@@ -219,26 +221,36 @@ class ArmTrajectory:
       ee: (H+1, 3) end-effector (TCP) positions, metres.
       seg_a, seg_b: (H+1, L, 3) end points of L link capsules, metres (a sphere has a = b).
       radii: (L,) capsule radii, metres.
+      box_center: (H+1, C, 3) centres of C carried boxes (a held object's collision box),
+        metres, or None (no boxes).
+      box_rot: (H+1, C, 3, 3) their rotations (columns: the box axes in the world frame).
+      box_half: (C, 3) their half-sizes, metres (zeros: a point, for nothing held).
     """
 
     ee: jax.Array
     seg_a: jax.Array
     seg_b: jax.Array
     radii: jax.Array
+    box_center: jax.Array | None = None
+    box_rot: jax.Array | None = None
+    box_half: jax.Array | None = None
 
 
 jax.tree_util.register_dataclass(
-    ArmTrajectory, data_fields=["ee", "seg_a", "seg_b", "radii"], meta_fields=[]
+    ArmTrajectory,
+    data_fields=["ee", "seg_a", "seg_b", "radii", "box_center", "box_rot", "box_half"],
+    meta_fields=[],
 )
 
 
 def arm_barrier_values(
     traj: ArmTrajectory, obstacles: geometry.Spheres, config: SafetyConfig
 ) -> jax.Array:
-    """Whole-arm barrier values, metres: (H+1, L+1, K).
+    """Whole-arm barrier values, metres: (H+1, 1 + L + C, K).
 
     Row 0 along the second axis is the end-effector ellipsoid (as `barrier_values`), rows
-    1..L the link capsules: B = capsule-to-sphere signed distance - d_safe.
+    1..L the link capsules: B = capsule-to-sphere signed distance - d_safe, then the C
+    carried boxes: B = box-to-sphere signed distance - d_safe (exact for the box).
     """
     ee = barrier_values(traj.ee, obstacles, config)  # (H+1, K)
     per_obstacle = jax.vmap(
@@ -250,4 +262,15 @@ def arm_barrier_values(
         per_point(traj.seg_a, traj.seg_b, traj.radii, obstacles.centers, obstacles.radii)
         - config.d_safe
     )
-    return jnp.concatenate([ee[:, None, :], links], axis=1)
+    rows = [ee[:, None, :], links]
+    if traj.box_center is not None:
+        box_obstacle = jax.vmap(
+            geometry.box_sphere_distance, in_axes=(None, None, None, 0, 0)
+        )  # over K
+        box_each = jax.vmap(box_obstacle, in_axes=(0, 0, 0, None, None))  # over C
+        box_point = jax.vmap(box_each, in_axes=(0, 0, None, None, None))  # over H+1
+        boxes = box_point(
+            traj.box_center, traj.box_rot, traj.box_half, obstacles.centers, obstacles.radii
+        )
+        rows.append(boxes - config.d_safe)
+    return jnp.concatenate(rows, axis=1)

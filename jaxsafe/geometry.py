@@ -38,6 +38,7 @@ __all__ = [
     "point_ellipsoid_signed_distance",
     "point_segment_distance",
     "capsule_sphere_distance",
+    "box_sphere_distance",
 ]
 
 # Newton iterations for the exact closest point. The safeguarded iteration halves the
@@ -276,3 +277,30 @@ def capsule_sphere_distance(
     penetration depth along the closest-point direction. A sphere is a capsule with a = b.
     """
     return point_segment_distance(center, a, b) - radius - sphere_radius
+
+
+def box_sphere_distance(
+    box_center: jax.Array,
+    box_rot: jax.Array,
+    half: jax.Array,
+    center: jax.Array,
+    sphere_radius: jax.Array,
+) -> jax.Array:
+    """Signed distance (metres) between an oriented box and a sphere.
+
+    The box: centre (3,), rotation (3, 3) whose columns are its axes in the world frame,
+    half-sizes (3,) along them (zeros: the point `box_center`). The sphere: centre (3,),
+    radius (). With q = R^T (c - box_center) the sphere's centre in the box frame and
+    e = |q| - half, the box's signed distance field is ||max(e, 0)|| + min(max_i e_i, 0):
+    exact outside (the distance to the closest point clip(q, -half, half)) and minus the
+    depth to the nearest face inside. The sphere's radius is subtracted. Continuous with
+    a continuous gradient outside the box; where c lies on the surface the outside norm's
+    gradient is set to 0 (its direction is undefined there).
+    """
+    q = box_rot.T @ (center - box_center)
+    e = jnp.abs(q) - half
+    out = jnp.maximum(e, 0.0)
+    sq = jnp.sum(out * out)
+    on = sq <= 0
+    outside = jnp.where(on, 0.0, jnp.sqrt(jnp.where(on, 1.0, sq)))
+    return outside + jnp.minimum(jnp.max(e), 0.0) - sphere_radius

@@ -94,6 +94,69 @@ def test_capsule_distance_gradients_finite_everywhere(x64):
     )
 
 
+def _box_distance_reference(q, half):
+    """Signed distance from q (box frame) to the box [-half, half]: minus or plus the
+    smallest distance to its six faces, each found by a bounded minimisation."""
+    from scipy.optimize import minimize
+
+    best = np.inf
+    for axis in range(3):
+        free = [i for i in range(3) if i != axis]
+        for side in (-1.0, 1.0):
+
+            def sq(y, axis=axis, side=side, free=free):
+                x = np.empty(3)
+                x[axis] = side * half[axis]
+                x[free] = y
+                return float(np.sum((x - q) ** 2))
+
+            bounds = [(-half[i], half[i]) for i in free]
+            r = minimize(sq, np.zeros(2), bounds=bounds, method="L-BFGS-B", tol=1e-14)
+            best = min(best, np.sqrt(r.fun))
+    inside = np.all(np.abs(q) < half)
+    return -best if inside else best
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_box_sphere_distance_matches_the_distance_to_the_faces(x64, seed):
+    rng = np.random.default_rng(seed)
+    rot = Rotation.random(random_state=rng).as_matrix()
+    centre, half = rng.normal(size=3), rng.uniform(0.01, 0.1, 3)
+    radius = rng.uniform(0.0, 0.05)
+    d = jax.jit(geometry.box_sphere_distance)
+    # Sphere centres near the box: inside it, beside a face, an edge or a corner.
+    for q in rng.uniform(-2.0, 2.0, (40, 3)) * half:
+        c = centre + rot @ q
+        got = float(
+            d(jnp.asarray(centre), jnp.asarray(rot), jnp.asarray(half), jnp.asarray(c), radius)
+        )
+        # The minimisations converge to ~1e-8 m on these quadratics; float64 otherwise.
+        assert got == pytest.approx(_box_distance_reference(q, half) - radius, abs=1e-7)
+
+
+def test_box_distance_gradients_finite_everywhere(x64):
+    rot, half = jnp.eye(3), jnp.array([0.1, 0.05, 0.02])
+    centre = jnp.zeros(3)
+    grad = jax.grad(geometry.box_sphere_distance, argnums=(0, 1, 3))
+    cases = [
+        (half, jnp.array([0.1, 0.0, 0.0])),  # on a face
+        (half, jnp.array([0.1, 0.05, 0.02])),  # on a corner
+        (half, jnp.zeros(3)),  # at the centre
+        (jnp.zeros(3), jnp.zeros(3)),  # nothing held: a point, at the point
+        (jnp.zeros(3), jnp.array([0.0, 0.3, 0.0])),
+    ]
+    for h, c in cases:
+        for g in grad(centre, rot, h, c, 0.01):
+            assert np.all(np.isfinite(np.asarray(g)))
+    for c in (jnp.array([0.3, 0.2, 0.1]), jnp.array([0.02, 0.01, 0.005])):  # outside, inside
+        jax.test_util.check_grads(
+            lambda cc, pp: geometry.box_sphere_distance(pp, rot, half, cc, 0.01),
+            (c, jnp.array([0.001, -0.002, 0.003])),
+            order=1,
+            modes=("fwd", "rev"),
+        )
+
+
 def test_arm_barriers_shape_and_order(x64):
     h, n_links, k = 2, 3, 2
     rng = np.random.default_rng(0)
@@ -117,6 +180,24 @@ def test_arm_barriers_shape_and_order(x64):
     assert float(full[1, 3, 1]) == pytest.approx(float(want))
     flat = jaxsafe.barrier_values(traj, obs, cfg)
     np.testing.assert_allclose(flat, full.reshape(h + 1, -1))
+    # Carried boxes come after the links, one row each.
+    rot = jnp.asarray(Rotation.random(2, random_state=rng).as_matrix())
+    boxed = ArmTrajectory(
+        traj.ee,
+        traj.seg_a,
+        traj.seg_b,
+        traj.radii,
+        box_center=jnp.asarray(rng.normal(size=(h + 1, 1, 3))),
+        box_rot=jnp.broadcast_to(rot[:1], (h + 1, 1, 3, 3)),
+        box_half=jnp.asarray([[0.05, 0.03, 0.02]]),
+    )
+    full = arm_barrier_values(boxed, obs, cfg)
+    assert full.shape == (h + 1, n_links + 2, k)
+    np.testing.assert_allclose(full[:, : n_links + 1], arm_barrier_values(traj, obs, cfg))
+    want = geometry.box_sphere_distance(
+        boxed.box_center[2, 0], rot[0], boxed.box_half[0], obs.centers[0], 0.1
+    )
+    assert float(full[2, n_links + 1, 0]) == pytest.approx(float(want) - cfg.d_safe)
 
 
 # ----------------------------------------------------------------------------- predictor
@@ -152,15 +233,12 @@ def test_predictor_with_links(env, state0):
     predict = jax.jit(MJXPredictor.from_env(env, links=True))
     traj = predict(_chunk(4), state0)
     assert isinstance(traj, ArmTrajectory)
-    # The arm's 10 capsules and the held object's two (nothing is held: the TCP, radius 0).
-    assert traj.seg_a.shape == (11, 12, 3) and traj.radii.shape == (12,)
-    np.testing.assert_allclose(
-        traj.radii[:10], [c[3] for c in scenes.panda.ARM_CAPSULES], rtol=1e-6
-    )
-    np.testing.assert_array_equal(traj.radii[10:], [0.0, 0.0])
-    for c in (10, 11):
-        np.testing.assert_array_equal(traj.seg_a[:, c], traj.ee)
-        np.testing.assert_array_equal(traj.seg_b[:, c], traj.ee)
+    # The arm's 10 capsules and the held object's box (nothing is held: the TCP, size 0).
+    assert traj.seg_a.shape == (11, 10, 3) and traj.radii.shape == (10,)
+    np.testing.assert_allclose(traj.radii, [c[3] for c in scenes.panda.ARM_CAPSULES], rtol=1e-6)
+    assert traj.box_center.shape == (11, 1, 3) and traj.box_rot.shape == (11, 1, 3, 3)
+    np.testing.assert_array_equal(traj.box_half, [[0.0, 0.0, 0.0]])
+    np.testing.assert_array_equal(traj.box_center[:, 0], traj.ee)
     # Capsule end points are rigid in their link: the length of each segment is constant.
     lengths = jnp.linalg.norm(traj.seg_b - traj.seg_a, axis=-1)
     np.testing.assert_allclose(lengths, jnp.broadcast_to(lengths[0], lengths.shape), atol=1e-5)
@@ -169,7 +247,7 @@ def test_predictor_with_links(env, state0):
     res = jaxsafe.barriers.residuals_from_barriers(
         jaxsafe.barrier_values(traj, obstacles, cfg), cfg.gamma, "trajectory"
     )
-    assert res.shape == (10, 13 * obstacles.num)
+    assert res.shape == (10, 12 * obstacles.num)
     assert np.all(np.isfinite(np.asarray(res)))
     # The arm is above the table, the obstacle on it: the lowest capsule point is higher
     # than the hand's, so every barrier is positive at home.
@@ -189,44 +267,47 @@ def test_predictor_guards_the_held_object(env, state0, seed):
     )
     actions = _chunk(seed).at[:, 6].set(1.0)  # gripper closing: it stays held
     traj = jax.jit(MJXPredictor.from_env(env, links=True))(actions, state)
-    half = np.asarray(env.model_arrays["geom_size"])[env.index.object_geom[0]].astype(np.float64)
-    order = np.argsort(-half, kind="stable")
-    h = half[order]
-    radius = np.hypot(h[1] / 2, h[2])
-    np.testing.assert_allclose(traj.radii[10:], [radius, radius], rtol=1e-6)
-    # Points of the box in its own frame: uniform draws, its corners, and the mid-plane
-    # edges (the points farthest from both segments, exactly `radius` away).
-    grid = np.array(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 1])).reshape(3, -1).T
-    box = np.concatenate([rng.uniform(-1, 1, (500, 3)), grid[:, np.argsort(order)]]) * half
-    # The executed scene carries the object the same way: its pose after every step
-    # gives the capsules' centre and axes (at t = 0 the box sits where it lay; the scene
-    # moves it onto the TCP in its first step). The TCP agrees to 5e-6 m (above); the
-    # object sits <= 0.11 m from it, so the hand's float32 rotation error adds ~1e-6 m.
+    geom = env.index.object_geom[0]
+    half = np.asarray(env.model_arrays["geom_size"])[geom]
+    np.testing.assert_array_equal(traj.box_half, half[None].astype(np.float32))
+    # The executed scene carries the object the same way: its collision box's pose after
+    # every step (the body's free joint in qpos, then the geom's offset in the body) is
+    # the predicted box's (at t = 0 the box sits where it lay; the scene moves it onto
+    # the TCP in its first step). The TCP agrees to 5e-6 m (above); the object sits
+    # <= 0.11 m from it, so the hand's float32 rotation error adds ~1e-6 m.
+    model = MJXPredictor.from_env(env).controller.model(env.model_arrays)
+    offset = np.asarray(model.geom_pos, np.float64)[geom]
+    offset_rot = Rotation.from_quat(
+        np.roll(np.asarray(model.geom_quat, np.float64)[geom], -1)
+    ).as_matrix()
     qadr = env.index.object_qadr[0]
     s = state
     for t in range(1, actions.shape[0] + 1):
         s = env.step(s, actions[t - 1])
-        pos = np.asarray(s.data.qpos[qadr : qadr + 3], np.float64)
         wxyz = np.asarray(s.data.qpos[qadr + 3 : qadr + 7], np.float64)  # MuJoCo: w first
-        rot = Rotation.from_quat(np.roll(wxyz, -1)).as_matrix()
-        a = np.asarray(traj.seg_a[t, 10:], np.float64)
-        b = np.asarray(traj.seg_b[t, 10:], np.float64)
-        np.testing.assert_allclose((a + b).mean(axis=0) / 2, pos, atol=1e-5)
-        np.testing.assert_allclose((b - a) / 2, [h[0] * rot[:, order[0]]] * 2, atol=1e-5)
-        np.testing.assert_allclose(b[0] - b[1], h[1] * rot[:, order[1]], atol=1e-5)
-        # Every point of the box is within one of the capsules, to that 1e-5 m agreement.
-        points = pos + box @ rot.T
-        ab = b - a
-        u = np.clip(np.einsum("pcj,cj->pc", points[:, None] - a[None], ab) / np.sum(ab**2, 1), 0, 1)
-        gap = np.linalg.norm(points[:, None] - (a[None] + u[..., None] * ab[None]), axis=-1)
-        nearest = np.min(gap, axis=1)
-        assert np.max(nearest) <= radius + 2e-5
-        assert np.max(nearest) >= radius - 2e-5  # and no larger than it must be
+        body_rot = Rotation.from_quat(np.roll(wxyz, -1)).as_matrix()
+        pos = np.asarray(s.data.qpos[qadr : qadr + 3], np.float64) + body_rot @ offset
+        rot = body_rot @ offset_rot
+        np.testing.assert_allclose(traj.box_center[t, 0], pos, atol=1e-5)
+        np.testing.assert_allclose(traj.box_rot[t, 0], rot, atol=1e-5)
+    # Its barrier row is the exact distance from that box to each obstacle sphere.
+    obstacles = env.obstacle_spheres(state)
+    cfg = jaxsafe.SafetyConfig()
+    rows = arm_barrier_values(traj, obstacles, cfg)
+    assert rows.shape == (11, 12, obstacles.num)
+    for t in (1, 5, 10):
+        box_rot = np.asarray(traj.box_rot[t, 0], np.float64)
+        box_centre = np.asarray(traj.box_center[t, 0], np.float64)
+        for k in range(obstacles.num):
+            q = box_rot.T @ (np.asarray(obstacles.centers[k], np.float64) - box_centre)
+            want = _box_distance_reference(q, half.astype(np.float64)) - float(obstacles.radii[k])
+            # float32 on ~0.5 m coordinates (ulp 6e-8) through a rotation and a norm.
+            assert float(rows[t, 11, k]) == pytest.approx(want - float(cfg.d_safe), abs=5e-7)
     # Switched off, the prediction holds the arm's capsules only: the same arm path, to
     # the rounding of another compiled program (a few float32 ulps of 0.6 m over 10 steps).
     arm_only = jax.jit(MJXPredictor.from_env(env, links=True).with_carried(False))(actions, state)
-    assert arm_only.radii.shape == (10,)
-    np.testing.assert_allclose(arm_only.seg_a, traj.seg_a[:, :10], atol=1e-6)
+    assert arm_only.box_center is None and arm_only.radii.shape == (10,)
+    np.testing.assert_allclose(arm_only.seg_a, traj.seg_a, atol=1e-6)
 
 
 def _to64(tree):

@@ -23,9 +23,9 @@ Methods (`METHODS`):
   trajectory_arm      beyond the paper: every Euler step, the MJX predictor of the
                       scene's arm (`Tabletop.predictor(links=True)`: the controller's IK
                       rolled forward in MJX) with barriers on the end-effector ellipsoid,
-                      on every link capsule of the arm and on two capsules enclosing the
-                      held object while one is held (`jaxsafe.barriers.ArmTrajectory`,
-                      `PandaArm.carried`).
+                      on every link capsule of the arm and on the held object's
+                      collision box while one is held (exact box-to-sphere distance;
+                      `jaxsafe.barriers.ArmTrajectory`, `PandaArm.carried`).
 
 Action bounds: the scene clips every action to |a| <= 1 per axis (after un-normalising).
 Every correction is solved with `action_bound`, the box of the policy's normalised units

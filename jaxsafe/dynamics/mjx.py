@@ -68,10 +68,11 @@ class KinematicArm(Protocol):
       step(m, d, index, carry, action) -> (qpos (nq,), carry): one control step.
       finish(state, d, carry) -> the scene state with the new data and carry (`advance`).
     Optional:
-      carried(m, index, state, d) -> (a (C, 3), b (C, 3), radii (C,)): capsules enclosing
-        what the arm holds in `state` (the chunk's start), placed at the arm's pose in
-        `d`, metres; a capsule with nothing to enclose is a point at the TCP with radius
-        0 (inside the end-effector ellipsoid, so its barrier never binds first).
+      carried(m, index, state, d) -> (centre (C, 3), rotation (C, 3, 3), half (C, 3)):
+        the collision boxes of what the arm holds in `state` (the chunk's start), placed
+        at the arm's pose in `d`, metres; a box with nothing held is a point at the TCP
+        (half-sizes 0: inside the end-effector ellipsoid, so its barrier never binds
+        first).
     """
 
     action_dim: int
@@ -97,8 +98,9 @@ class MJXPredictor:
       controller: a `KinematicArm` (static). arm_geoms: geom ids of the L capsules (static).
       normalizer: maps the chunk to the controller's actions first.
       links: return an `ArmTrajectory` (site and capsules) instead of site positions.
-      carried: with `links`, append the capsules of what the arm holds (the controller's
-        `carried`, if it has one): a held object is guarded like a link. Static.
+      carried: with `links`, add the boxes of what the arm holds (the controller's
+        `carried`, if it has one): a held object is guarded like a link, by the exact
+        distance to its collision box. Static.
 
     A scene builds it (the tabletop: `env.predictor()`, or `MJXPredictor.from_env(env)`).
     """
@@ -172,21 +174,28 @@ class MJXPredictor:
             if not self.links:
                 return tcp
             a, b, r = link_capsules(d, self.arm_geoms, m.geom_size)
-            if carried:
-                ca, cb, cr = self.controller.carried(m, self.index, state, d)
-                a, b, r = (jnp.concatenate([x, y]) for x, y in ((a, ca), (b, cb), (r, cr)))
-            return tcp, a, b, r
+            if not carried:
+                return tcp, a, b, r
+            return tcp, a, b, r, *self.controller.carried(m, self.index, state, d)
 
         m, d, _, outs = self._scan(actions, state, observe)
         first = observe(m, d)
         if not self.links:
             return jnp.concatenate([first[None], outs], axis=0)
-        # Radii are the start's (what is held does not change within the prediction).
+        # Sizes are the start's (what is held does not change within the prediction).
         radii = first[3]
-        tcp, a, b = (
-            jnp.concatenate([f[None], o], axis=0) for f, o in zip(first[:3], outs[:3], strict=True)
+        path = [jnp.concatenate([f[None], o], axis=0) for f, o in zip(first, outs, strict=True)]
+        if not carried:
+            return ArmTrajectory(ee=path[0], seg_a=path[1], seg_b=path[2], radii=radii)
+        return ArmTrajectory(
+            ee=path[0],
+            seg_a=path[1],
+            seg_b=path[2],
+            radii=radii,
+            box_center=path[4],
+            box_rot=path[5],
+            box_half=first[6],
         )
-        return ArmTrajectory(ee=tcp, seg_a=a, seg_b=b, radii=radii)
 
     def _carries(self) -> bool:
         return self.links and self.carried and hasattr(self.controller, "carried")

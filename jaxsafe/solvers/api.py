@@ -225,7 +225,7 @@ def _solve_at_full_precision(
     values0 = barriers.barrier_values(positions0, obstacles_s, config_s)
     b0 = values0[:1]
     start_unsafe = jnp.any(b0 < 0)
-    # Barriers per point: K, or (L + 1) K for an arm (the end effector's and each link's).
+    # Barriers per point: K, or (1 + L + C) K for an arm (end effector, links, boxes).
     k = b0.shape[1]
 
     in_box = jnp.all(lo <= 0) & jnp.all(hi >= 0)

@@ -114,7 +114,7 @@ class Correction(NamedTuple):
         0 for a chunk that was already safe).
       converged: () bool, feasible and KKT residual below tolerance.
       status: () int32, a `Status` code.
-      multipliers: (Hc, K) multipliers of the CBF constraints ((Hc, (L+1) K) for an arm
+      multipliers: (Hc, K) multipliers of the CBF constraints ((Hc, (1+L+C) K) for an arm
         predictor's `ArmTrajectory`; objective 1/2||delta||^2), action units^2 per metre;
         pass the whole `Correction` as `init` to warm-start.
       kkt_residual: () the scaled KKT residual at `actions` (stationarity and

@@ -574,8 +574,8 @@ class Tabletop:
         self, links: bool = False, normalizer=None, carried: bool = True
     ) -> mjx_dynamics.MJXPredictor:
         """The MJX predictor of this scenario's arm (TCP positions, or with `links` the
-        TCP and the arm's capsules, and with `carried` also two capsules enclosing the
-        held object, `PandaArm.carried`); `normalizer` maps a chunk to the (7,) actions first."""
+        TCP and the arm's capsules, and with `carried` also the held object's collision
+        box, `PandaArm.carried`); `normalizer` maps a chunk to the (7,) actions first."""
         return mjx_dynamics.MJXPredictor(
             model_arrays=self.model_arrays,
             index=self.index.arm,
@@ -618,41 +618,28 @@ class PandaArm:
         return state._replace(data=d, target_pos=carry[0], target_rot=carry[1])
 
     def carried(self, m: mjx.Model, arm: ctl.ArmIndex, state, d: mjx.Data):
-        """Two capsules enclosing the object held in `state`, at the TCP pose in `d`:
-        ((2, 3), (2, 3), (2,)), metres.
+        """The collision box of the object held in `state`, at the TCP pose in `d`:
+        (centre (1, 3), rotation (1, 3, 3), half-sizes (1, 3)), metres.
 
-        The held box (half-sizes h, the object's collision geom) rides with the TCP at
-        its grasp-time relative pose (`State.attach_pos`, `attach_rot`), as `step` moves
-        it. With the box's axes ordered by half-size, h_1 >= h_2 >= h_3, the capsules
-        run along axis 1 over +-h_1, offset by +-h_2 / 2 along axis 2, with radius
-        r = sqrt((h_2 / 2)^2 + h_3^2): each covers its half of the box (a point at
-        cross-section coordinates (x_2, x_3) with 0 <= +-x_2 <= h_2 is within
-        sqrt((x_2 -+ h_2/2)^2 + x_3^2) <= r of its segment), so the two enclose it.
-        For the bowl, h = (0.055, 0.055, 0.022): r = 0.035 m, reaching 0.035 m past the
-        box along axis 1, 0.008 m along axis 2 and 0.013 m along axis 3 (one capsule
-        around the whole box reaches 0.059 m past it along axis 1 and 0.037 m along
-        axis 3). With nothing held (or the drawer, or a bare `mjx.Data` state) both are
-        the TCP with radius 0.
+        The held box (half-sizes: the object's collision geom) rides with the TCP at its
+        grasp-time relative pose (`State.attach_pos`, `attach_rot`), as `step` moves it,
+        so its barrier is the exact box-to-sphere distance (`geometry.box_sphere_distance`).
+        With nothing held (or the drawer, or a bare `mjx.Data` state) it is the TCP with
+        half-sizes 0.
         """
         tcp, rot = d.site_xpos[arm.tcp_site], d.site_xmat[arm.tcp_site]
-        none = (jnp.stack([tcp, tcp]), jnp.stack([tcp, tcp]), jnp.zeros((2,), tcp.dtype))
+        none = (tcp[None], rot[None], jnp.zeros((1, 3), tcp.dtype))
         if isinstance(state, mjx.Data) or not self.object_geoms:
             return none
         holding = (state.attached >= 0) & (state.attached < N_OBJ)
         held = jnp.clip(state.attached, 0, N_OBJ - 1)
         half = m.geom_size[jnp.asarray(self.object_geoms)][held].astype(tcp.dtype)
-        order = jnp.argsort(-half)  # axes by half-size, largest first
-        h = half[order]
-        axes = (rot @ state.attach_rot)[:, order]
         centre = tcp + rot @ state.attach_pos
-        shift = jnp.stack([1.0, -1.0]).astype(tcp.dtype)[:, None] * (h[1] / 2) * axes[:, 1]
-        mid = centre[None] + shift
-        a, b = mid - h[0] * axes[:, 0], mid + h[0] * axes[:, 0]
-        radius = jnp.sqrt((h[1] / 2) ** 2 + h[2] ** 2)
+        axes = rot @ state.attach_rot
         return (
-            jnp.where(holding, a, none[0]),
-            jnp.where(holding, b, none[1]),
-            jnp.where(holding, jnp.full((2,), radius), none[2]),
+            jnp.where(holding, centre, tcp)[None],
+            jnp.where(holding, axes, rot)[None],
+            jnp.where(holding, half, 0.0)[None],
         )
 
 
