@@ -329,7 +329,8 @@ def test_gradients_through_rollout_match_finite_differences(env, state0, x64):
     state = _to64(state0)
     obstacles = _to64(env.obstacle_spheres(state0))
     cfg = jaxsafe.SafetyConfig(d_safe=0.01, gamma=0.5)
-    weights = jnp.linspace(0.5, 1.5, 3 * 13 * obstacles.num).reshape(3, -1)
+    # Rows per step: the end effector, 10 link capsules and the held box (here a point).
+    weights = jnp.linspace(0.5, 1.5, 3 * 12 * obstacles.num).reshape(3, -1)
 
     def loss(actions):
         res = jaxsafe.cbf_residuals(actions, state, obstacles, cfg, pred)
