@@ -22,6 +22,7 @@ provenance is kept under "merged_from".
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 from pathlib import Path
 
@@ -56,13 +57,18 @@ def main() -> None:
 
 def merge(paths, tag, write, out_dir) -> None:
     """The union of the rows of the results files `paths` (the last file's row where
-    several hold a cell), written as `safelibero_mjx[_<tag>]` in `out_dir`."""
-    cells, timings, sources, protocol = {}, {}, [], None
+    several hold a cell), written as `safelibero_mjx[_<tag>]` in `out_dir`.
+
+    Every source keeps its own pool timings in its provenance entry; the merged file's
+    top-level `timings` holds the keys that only one source has (the same method, execute
+    count and suite timed in several runs, e.g. one cell per run, would otherwise
+    overwrite each other)."""
+    cells, sources, protocol = {}, [], None
     for path in paths:
         data = json.loads(Path(path).read_text())
         protocol = protocol or data.get("protocol")
-        timings.update(data.get("timings", {}))
         source = {"file": str(path), **recorded_provenance(data)}
+        source["timings"] = data.get("timings", {})
         if data.get("merged_from"):
             # A file that is itself a merge keeps its runs' provenance (each run's commit).
             source["merged_from"] = data["merged_from"]
@@ -72,6 +78,8 @@ def merge(paths, tag, write, out_dir) -> None:
     if not cells:
         raise SystemExit(f"no rows in {', '.join(map(str, paths))}")
     rows = list(cells.values())
+    seen = collections.Counter(k for s in sources for k in s["timings"])
+    timings = {k: v for s in sources for k, v in s["timings"].items() if seen[k] == 1}
     name = "safelibero_mjx" + (f"_{tag}" if tag else "")
     payload = {
         "protocol": protocol,

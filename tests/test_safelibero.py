@@ -135,9 +135,15 @@ def test_scenario_groups_run_and_write_one_pool_per_cell(monkeypatch):
     ]
     assert pools == [[c] for c in cells]  # one pool per cell, in the jobs' order
     assert written == list(range(1, len(cells) + 1))  # the file is written after each cell
+    suite = {"spatial_1_level_II": "spatial", "spatial_1_level_I": "spatial"}
+    suite["goal_2_level_I"] = "goal"
     assert sorted(timings) == sorted(
-        f"{m}/execute_8/{s}" + ("/obstacle_free" if f else "") for m, s, f in cells
+        f"{m}/execute_8/{suite[s]}[{s}" + ("/free]" if f else "]") for m, s, f in cells
     )
+    # A pool of a whole suite (its 8 obstacle cells and 4 obstacle-free) is keyed by it.
+    spatial = [f"spatial_{t}_level_{lv}" for t in range(1, 5) for lv in ("I", "II")]
+    _, whole = sl.run(None, ("none",), spatial, 1, sl.Protocol(step_limit=4), group="suite")
+    assert list(whole) == ["none/execute_8/spatial"]
     with pytest.raises(ValueError, match="scenario"):
         sl.run(None, ("none",), scen, 1, group="world")
 
@@ -358,6 +364,8 @@ def test_merge_takes_the_union_of_cells_and_the_last_file_for_shared_ones(tmp_pa
     rows = source["rows"]
     assert len(rows) >= 4
     first, second = dict(source, rows=rows[: len(rows) // 2 + 1]), dict(source)
+    first["timings"] = {"none/execute_8/goal": {"seconds": 1.0}, "none/execute_8/long": {}}
+    second["timings"] = {"none/execute_8/goal": {"seconds": 2.0}}  # another run, same key
     changed = dict(rows[len(rows) // 2], success=-1.0)  # a cell both files hold
     second["rows"] = [changed, *rows[len(rows) // 2 + 1 :]]
     paths = []
@@ -375,6 +383,12 @@ def test_merge_takes_the_union_of_cells_and_the_last_file_for_shared_ones(tmp_pa
     assert sorted(map(sl.row_key, merged)) == sorted(map(sl.row_key, rows))  # every cell once
     assert [r for r in merged if sl.row_key(r) == sl.row_key(changed)] == [changed]
     assert [s["file"] for s in written["payload"]["merged_from"]] == list(map(str, paths))
+    # Timings: each run's own under its provenance; only unshared keys at the top.
+    assert [s["timings"] for s in written["payload"]["merged_from"]] == [
+        first["timings"],
+        second["timings"],
+    ]
+    assert written["payload"]["timings"] == {"none/execute_8/long": {}}
     # Merging a merged file again keeps the provenance of the runs it was made from.
     nested = dict(source, merged_from=[{"file": "run_a.json", "commit": "abc"}])
     paths.append(tmp_path / "merged_before.json")

@@ -801,7 +801,8 @@ def run(
     Cells whose row is in `done` (same method, scenario, setting, execute, episodes, seed
     and step limit) are skipped (resume). After each pool, `on_method(rows, timings)`
     gets every row so far (e.g. to write the results file).
-    Returns (rows, timings {"<method>/execute_<E>/<suites>": {seconds, episodes, ...}}).
+    Returns (rows, timings {"<method>/execute_<E>/<suites>[<cells>]": {seconds, episodes,
+    ...}}, the cells named where a pool holds only some of its suites' cells).
     """
     from jaxsafe.scenes.tabletop.suites import SUITES
 
@@ -843,11 +844,7 @@ def run(
             policy, cells, episodes, protocol, progress=progress, desc=f"{names} episodes"
         )
         rows += summarize(cells, result, protocol)
-        if group == "scenario":
-            ((_, cell),) = cells
-            where = cell.scenario + ("/obstacle_free" if cell.obstacle_free else "")
-        else:
-            where = "+".join(dict.fromkeys(c.suite for _, c in cells))
+        where = _timing_place(cells)
         timings[f"{names}/execute_{protocol.execute}/{where}"] = {
             "seconds": result["seconds"],
             "episodes": len(cells) * episodes,
@@ -858,6 +855,23 @@ def run(
         if on_method is not None:
             on_method(rows, timings)
     return rows, timings
+
+
+def _timing_place(cells: Sequence[tuple[str, Job]]) -> str:
+    """A pool's place in the timings' keys: its suites, and where the pool holds fewer
+    than all of those suites' cells (one cell per run, as `--group scenario` or runs in
+    parts), its cells as well, so that runs resumed into one file keep every pool's time."""
+    suites = dict.fromkeys(c.suite for _, c in cells)
+    where = "+".join(suites)
+    methods = dict.fromkeys(m for m, _ in cells)
+    every = [c for m in methods for c in jobs(m, _select_scenarios("*")) if c.suite in suites]
+    if len(cells) < len(every):
+        where += (
+            "["
+            + ",".join(c.scenario + ("/free" if c.obstacle_free else "") for _, c in cells)
+            + "]"
+        )
+    return where
 
 
 def load_rows(path: str | Path) -> tuple[list[dict], dict]:
