@@ -76,7 +76,7 @@ def test_jobs_and_scenario_selection():
         sl._select_scenarios("spatial_9_level_I")
 
 
-def test_resume_skips_finished_cells():
+def test_resume_skips_finished_cells(monkeypatch):
     done = [
         {
             "method": m,
@@ -102,6 +102,21 @@ def test_resume_skips_finished_cells():
         on_method=lambda *a: calls.append(a),
     )
     assert rows == done and timings == {} and calls == []  # nothing left to run
+    # Rows of another guidance budget are other cells: the default protocol runs them.
+    other = [dict(r, guide_iters=3) for r in done]
+    assert sl.row_key(other[0]) != sl.row_key(done[0])
+    monkeypatch.setattr(sl, "run_cells", lambda *a, **k: {"seconds": 1.0, "pool": {}})
+    monkeypatch.setattr(sl, "summarize", lambda cells, result, protocol: [{} for _ in cells])
+    rows, _ = sl.run(
+        None,
+        ("none", "aegis"),
+        ["spatial_1_level_II"],
+        1,
+        sl.Protocol(step_limit=4),
+        free_tasks=["spatial_1"],
+        done=other,
+    )
+    assert len(rows) == 2 * len(other)  # the done rows and every cell run again
 
 
 def test_scenario_groups_run_and_write_one_pool_per_cell(monkeypatch):
@@ -153,6 +168,12 @@ def test_bench_cli_parses_the_options():
     sl.add_arguments(parser)
     args = parser.parse_args(["--smoke", "--methods", "none,aegis", "--resume"])
     assert args.smoke and args.resume and args.methods == "none,aegis"
+    assert args.guide_iters == "auto"
+    assert parser.parse_args(["--guide-iters", "3"]).guide_iters == 3
+    assert parser.parse_args(["--guide-iters", "none"]).guide_iters is None
+    for bad in ("0", "x"):
+        with pytest.raises(SystemExit):
+            parser.parse_args(["--guide-iters", bad])
 
 
 # The suite's smoke configuration: none and aegis on one level-II scene, one episode of

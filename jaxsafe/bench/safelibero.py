@@ -144,6 +144,10 @@ class Protocol:
         (the semi-axes the scenes keep the task points clear for, the paper's Table 3).
       slots: worlds per scenario in a pool. seed: the sampler's noise seed.
       step_limit: overrides every scene's step limit (None: the scenes' 300 / 550).
+      guide_iters: `jaxsafe.sample`'s budget for the guidance corrections before the last
+        Euler step ("auto": the solver method's default, the full budget for the interior
+        point and the linearisation; None: the full budget; an int: that many iterations,
+        rounds for the linearisation). Recorded in the rows and part of a cell's key.
     """
 
     execute: int = 8
@@ -154,6 +158,7 @@ class Protocol:
     slots: int = 2
     seed: int = 0
     step_limit: int | None = None
+    guide_iters: int | None | str = "auto"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -304,6 +309,7 @@ def _episode_fns(policy, methods: Sequence[str], protocol: Protocol):
                 horizon=HORIZON,
                 action_dim=ACTION_DIM,
                 solver_options={"action_bound": bound} if guided else None,
+                guide_iters=protocol.guide_iters,
             )
             return out.actions, out.correction_norm, out.solver_status
 
@@ -568,6 +574,8 @@ def summarize(cells: Sequence[tuple[str, Job]], result: dict, protocol: Protocol
     for i, (method, cell) in enumerate(cells):
         row = _cell_row(method, cell, ep, i, per_chunk)
         row.update(execute=protocol.execute, seed=protocol.seed, step_limit=protocol.step_limit)
+        if protocol.guide_iters != "auto":
+            row["guide_iters"] = protocol.guide_iters
         row["raw"] = {
             f: np.asarray(ep[f][i]).tolist()
             for f in ("success", "collided", "robot_contact", "steps", "chunks")
@@ -772,7 +780,7 @@ def plot(rows: Sequence[dict], path: str | Path, execute: int | None = None) -> 
 def row_key(r: dict) -> tuple:
     """A row's cell: what `--resume` and merging match rows by."""
     return (r["method"], r["scenario"], r["level"] == "free", r["execute"], r["episodes"],
-            r.get("seed", 0), r.get("step_limit"))  # fmt: skip
+            r.get("seed", 0), r.get("step_limit"), r.get("guide_iters", "auto"))  # fmt: skip
 
 
 def run(
@@ -821,6 +829,7 @@ def run(
                 episodes,
                 protocol.seed,
                 protocol.step_limit,
+                protocol.guide_iters,
             )
             not in have  # fmt: skip
         ]
@@ -907,6 +916,13 @@ def add_arguments(parser: Any) -> None:
     parser.add_argument("--step-limit", type=int, default=None, help="override step limits")
     parser.add_argument("--slots", type=int, default=2, help="worlds per scenario in a pool")
     parser.add_argument("--seed", type=int, default=0, help="sampler noise seed")
+    parser.add_argument(
+        "--guide-iters",
+        type=_guide_iters,
+        default="auto",
+        help="iterations (rounds for the linearisation) of the guidance corrections before "
+        "the last Euler step: auto (the method's default), none (the full budget) or N",
+    )
     parser.add_argument("--weights", default=None, help="checkpoint (default: the shipped one)")
     parser.add_argument("--tag", default="", help="suffix of the results files' name")
     parser.add_argument("--resume", action="store_true", help="skip cells already in the file")
@@ -929,6 +945,20 @@ def add_arguments(parser: Any) -> None:
         "per cell (written per cell)",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _guide_iters(text: str) -> int | None | str:
+    if text in ("auto", "none"):
+        return None if text == "none" else text
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        import argparse
+
+        raise argparse.ArgumentTypeError(f"auto, none or a positive int; got {text!r}")
+    return n
 
 
 def _select_scenarios(spec: str) -> list[str]:
@@ -998,7 +1028,11 @@ def main(
     name = "safelibero_mjx" + ("_smoke" if args.smoke else "")
     name += f"_{args.tag}" if args.tag else ""
     protocol = Protocol(
-        execute=args.execute, slots=args.slots, seed=args.seed, step_limit=step_limit
+        execute=args.execute,
+        slots=args.slots,
+        seed=args.seed,
+        step_limit=step_limit,
+        guide_iters=args.guide_iters,
     )
     policy = trained.load(args.weights) if args.weights else trained.load_default()
     done, timings = load_rows(out_dir / f"{name}.json") if args.resume else ([], {})
