@@ -10,8 +10,8 @@
 # scenarios (and for none/trajectory the 16 obstacle-free tasks) x 50 episodes, one pool
 # per suite (`--group suite`: the results are written after each suite, so a step that
 # runs out of time keeps its finished suites; GROUP=scenario runs one pool per cell
-# instead, written per cell; SCENARIOS (a glob list, default all) restricts the cells), with
-# `--resume`: cells the results file
+# instead, written per cell; SCENARIOS (a glob list, default all) restricts the cells;
+# GUIDE_ITERS sets the guidance corrections' budget, `--guide-iters`), with `--resume`: cells the results file
 # already has are skipped, so calling a step again continues it. LIMIT_S (default 420)
 # bounds the benchmark itself; the wheels' install has its own 120 s.
 #
@@ -27,6 +27,7 @@ limit=${2:-420}
 slots=${SLOTS:-25}
 group=${GROUP:-suite}
 scenarios=${SCENARIOS:-*}
+guide=${GUIDE_ITERS:-auto}
 out=${OUT:-/tmp/out}
 res=build/safelibero
 mkdir -p "$out" "$res"
@@ -48,7 +49,7 @@ run() {  # run METHOD EXECUTE [extra options]
   local m=$1 e=$2
   shift 2
   timeout "$limit" python3 benchmarks/safelibero_mjx.py --methods "$m" --execute "$e" \
-    --episodes 50 --slots "$slots" --group "$group" --scenarios "$scenarios" --resume --no-progress --out-dir "$res" \
+    --episodes 50 --slots "$slots" --group "$group" --scenarios "$scenarios" --guide-iters "$guide" --resume --no-progress --out-dir "$res" \
     --note "GPU, benchmarks/safelibero_gpu.sh $step" "$@" 2>&1 | grep -v "warp" | tail -20
   echo "exit status ${PIPESTATUS[0]} (124: stopped at ${limit} s; call the step again)"
 }
