@@ -9,11 +9,11 @@
 # status (print what the results file has). A method step runs that method's 32
 # scenarios (and for none/trajectory the 16 obstacle-free tasks) x 50 episodes, one pool
 # per suite (`--group suite`: the results are written after each suite, so a step that
-# runs out of time keeps its finished suites; GROUP=scenario runs one pool per cell
-# instead, written per cell; SCENARIOS (a glob list, default all) restricts the cells;
-# GUIDE_ITERS sets the guidance corrections' budget, `--guide-iters`), with `--resume`: cells the results file
+# runs out of time keeps its finished suites), with `--resume`: cells the results file
 # already has are skipped, so calling a step again continues it. LIMIT_S (default 420)
-# bounds the benchmark itself; the wheels' install has its own 120 s.
+# bounds the benchmark itself; the wheels' install has its own 120 s. Environment:
+# GROUP=scenario runs one pool per cell (written per cell); SCENARIOS (a glob list,
+# default all) restricts the cells; GUIDE_ITERS sets `--guide-iters` (default auto).
 #
 # The results are written to build/safelibero/ (ignored, so a warm machine keeps it between
 # calls); a call that finds none there starts from $START (default the committed GPU
