@@ -91,31 +91,27 @@ def test_resume_skips_finished_cells(monkeypatch):
         for c in sl.jobs(m, ["spatial_1_level_II"], ["spatial_1"])
     ]
     calls = []
-    rows, timings = sl.run(
-        None,
-        ("none", "aegis"),
-        ["spatial_1_level_II"],
-        1,
-        sl.Protocol(step_limit=4),
-        free_tasks=["spatial_1"],
-        done=done,
-        on_method=lambda *a: calls.append(a),
-    )
+
+    def resume(rows):
+        return sl.run(
+            None,
+            ("none", "aegis"),
+            ["spatial_1_level_II"],
+            1,
+            sl.Protocol(step_limit=4),
+            free_tasks=["spatial_1"],
+            done=rows,
+            on_method=lambda *a: calls.append(a),
+        )
+
+    rows, timings = resume(done)
     assert rows == done and timings == {} and calls == []  # nothing left to run
     # Rows of another guidance budget are other cells: the default protocol runs them.
     other = [dict(r, guide_iters=3) for r in done]
     assert sl.row_key(other[0]) != sl.row_key(done[0])
     monkeypatch.setattr(sl, "run_cells", lambda *a, **k: {"seconds": 1.0, "pool": {}})
     monkeypatch.setattr(sl, "summarize", lambda cells, result, protocol: [{} for _ in cells])
-    rows, _ = sl.run(
-        None,
-        ("none", "aegis"),
-        ["spatial_1_level_II"],
-        1,
-        sl.Protocol(step_limit=4),
-        free_tasks=["spatial_1"],
-        done=other,
-    )
+    rows, _ = resume(other)
     assert len(rows) == 2 * len(other)  # the done rows and every cell run again
 
 

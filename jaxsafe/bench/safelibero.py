@@ -573,9 +573,7 @@ def summarize(cells: Sequence[tuple[str, Job]], result: dict, protocol: Protocol
     rows = []
     for i, (method, cell) in enumerate(cells):
         row = _cell_row(method, cell, ep, i, per_chunk)
-        row.update(execute=protocol.execute, seed=protocol.seed, step_limit=protocol.step_limit)
-        if protocol.guide_iters != "auto":
-            row["guide_iters"] = protocol.guide_iters
+        row.update(_setting_fields(protocol))
         row["raw"] = {
             f: np.asarray(ep[f][i]).tolist()
             for f in ("success", "collided", "robot_contact", "steps", "chunks")
@@ -777,6 +775,15 @@ def plot(rows: Sequence[dict], path: str | Path, execute: int | None = None) -> 
 # ----------------------------------------------------------------------------- the run
 
 
+def _setting_fields(protocol: Protocol) -> dict:
+    """The protocol's part of a row's cell (`row_key`), as rows record it (the guidance
+    budget only where it is not the default)."""
+    fields = dict(execute=protocol.execute, seed=protocol.seed, step_limit=protocol.step_limit)
+    if protocol.guide_iters != "auto":
+        fields["guide_iters"] = protocol.guide_iters
+    return fields
+
+
 def row_key(r: dict) -> tuple:
     """A row's cell: what `--resume` and merging match rows by."""
     return (r["method"], r["scenario"], r["level"] == "free", r["execute"], r["episodes"],
@@ -818,20 +825,16 @@ def run(
     have = {row_key(r) for r in rows}
 
     def todo(method):
+        setting = _setting_fields(protocol)
         return [
             (method, c)
             for c in jobs(method, scenarios, free_tasks)
-            if (
-                method,
-                c.scenario,
-                c.obstacle_free,
-                protocol.execute,
-                episodes,
-                protocol.seed,
-                protocol.step_limit,
-                protocol.guide_iters,
+            if row_key(
+                dict(
+                    method=method, scenario=c.scenario, level=c.level, episodes=episodes, **setting
+                )
             )
-            not in have  # fmt: skip
+            not in have
         ]
 
     if group not in ("method", "suite", "scenario"):
