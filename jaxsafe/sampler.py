@@ -25,6 +25,7 @@ unscheduled steps really skip the solver (`lax.cond` stays a branch).
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 from collections.abc import Callable
 from typing import Any, Literal, NamedTuple
@@ -268,7 +269,10 @@ def sample(
         (`diff="unrolled"`); `solver_options["diff"]` applies to the last correction.
         Guidance corrections run without the fallbacks (`polish`), which serve the last,
         executed one; at the full budget the two are one solver program, the fallbacks
-        switched on at the last step by a traced flag. Static.
+        switched on at the last step by a traced flag. With the sequential linearisation
+        (MJX predictors) a short budget is a traced bound in that one program too (one
+        compilation; the guidance derivative is the implicit one, exact where the
+        correction converged). Static.
     Returns:
       A `Sample`.
     Raises:
@@ -371,16 +375,27 @@ def _draw(
     # With the full budget at every step, guidance and last corrections differ only in
     # the fallbacks, which then take a traced switch: one solver program in the scan,
     # not two (the solver is most of the sampler's compile time).
+    # The sequential linearisation's rounds hold the costly predictor, so its short
+    # guidance budget is a traced bound in that one program instead (an unrolled
+    # derivative would run every round under vmap): its guidance derivative is then the
+    # implicit one, exact where the correction converged (`Sample.converged`).
     guide = {"polish": False}
-    if guide_iters is not None:
+    traced_budget = guide_iters is not None and options["method"].name == "linearized"
+    if guide_iters is not None and not traced_budget:
         guide.update(max_iters=int(guide_iters), diff="unrolled")
-    one_program = guide_iters is None and options.get("polish", True) is True
+    if traced_budget:  # the full budget is the method's own, the static bound
+        full = int(options.pop("max_iters", None) or options["method"].max_iters)
+        options["method"] = dataclasses.replace(options["method"], max_iters=full)
+    one_program = (guide_iters is None or traced_budget) and options.get("polish", True) is True
 
     def correction(i, chunk):
         if first == last:
             return solve(chunk)
         if one_program:
-            return solve(chunk, polish=i == last)
+            if not traced_budget:
+                return solve(chunk, polish=i == last)
+            budget = jnp.where(i == last, full, min(int(guide_iters), full)).astype(jnp.int32)
+            return solve(chunk, polish=i == last, max_iters=budget)
         return jax.lax.cond(i == last, solve, lambda c: solve(c, **guide), chunk)
 
     def step(carry, inputs):

@@ -122,6 +122,35 @@ def test_rows_are_dropped_unless_kept_and_rounds_are_timed():
         pool.run(envs, 1, _begin, _segment, block=0, progress=False)
 
 
+@dataclasses.dataclass(frozen=True)
+class _KeyedCounterEnv(_CounterEnv):
+    program_key: tuple = ("counter",)
+
+
+def test_pools_of_envs_with_one_program_key_trace_once():
+    # A method's pools per suite or per cell are new env objects each time: envs that
+    # name their static parts (`program_key`) share the compiled programs, others do not.
+    traced = []
+
+    def segment(env, ctx, carry, episode):
+        traced.append(1)
+        return _segment(env, ctx, carry, episode)
+
+    def run(env_type, base):
+        envs = [env_type({"base": jnp.int32(base)}, {"seed": jnp.int32(0)})]
+        out, _ = pool.run(envs, 2, _begin, segment, context=jnp.zeros(1, jnp.int32), progress=False)
+        return out["steps"]
+
+    np.testing.assert_array_equal(run(_KeyedCounterEnv, 4), [[4, 7]])
+    n = len(traced)
+    assert n > 0
+    np.testing.assert_array_equal(run(_KeyedCounterEnv, 6), [[6, 9]])  # its own data
+    assert len(traced) == n
+    run(_CounterEnv, 4)
+    run(_CounterEnv, 4)
+    assert len(traced) == 3 * n
+
+
 # ----------------------------------------------------------------------------- subprocesses
 
 

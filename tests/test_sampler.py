@@ -98,6 +98,49 @@ def test_guidance_and_last_correction_share_one_solver_program():
     assert once > 0
     assert loops("trajectory") == once
     assert loops("trajectory", guide_iters=3) > once
+    # The sequential linearisation's short guidance budget is a traced bound instead.
+    lin = {"solver_options": {"method": "linearized"}}
+    lin_once = loops("posthoc_trajectory", **lin)
+    assert loops("trajectory", guide_iters=2, **lin) == loops("trajectory", **lin) == lin_once
+
+
+def test_linearized_guidance_budget_is_the_euler_loop_with_that_budget():
+    """With the sequential linearisation, `guide_iters` bounds the guidance corrections'
+    rounds (a traced bound in the one program) and the last step keeps the full budget
+    and its fallbacks: the same chunk as the Euler loop written out with those budgets,
+    to float32 rounding of differently fused programs (1e-5 action units on O(1)
+    entries)."""
+    method = solvers.Linearized(max_iters=6)
+    noise = jax.random.normal(jax.random.key(11), (H, D))
+    opts = {"method": method}
+    got = jax.jit(
+        lambda: _sample(
+            "trajectory", jax.random.key(0), noise=noise, guide_iters=1, solver_options=opts
+        )
+    )()
+
+    @jax.jit
+    def written_out():
+        chunk = noise
+        for i in range(N):
+            chunk = chunk - _field(chunk, 1.0 - i / N, OBS) / N
+            last = i == N - 1
+            chunk = jaxsafe.correct(
+                chunk,
+                P0,
+                OBSTACLES,
+                CONFIG,
+                PREDICTOR,
+                method=method,
+                max_iters=None if last else 1,
+                polish=last,
+            ).actions
+        return chunk
+
+    want = written_out()
+    assert float(jnp.max(jnp.abs(want - noise))) > 0.1  # the field moved the chunk
+    np.testing.assert_allclose(np.asarray(got.actions), np.asarray(want), atol=1e-5)
+    assert int(got.solver_status[-1]) == int(solvers.Status.SUCCESS)
 
 
 def test_no_retrace_on_new_values():

@@ -969,3 +969,67 @@ def test_linearized_rounds_take_the_fallbacks_switch(x64):
         got, want_on, want_off = (np.asarray(getattr(c, field)) for c in (switched, polished, bare))
         lanes = on.reshape((-1,) + (1,) * (got.ndim - 1))
         np.testing.assert_array_equal(got, np.where(lanes, want_on, want_off))
+
+
+@pytest.mark.parametrize("name", ["sqp", "auglag", "linearized"])
+def test_a_traced_budget_is_the_static_one(x64, name):
+    # A budget given as an int array is data (one program for every budget, as the
+    # sampler's guidance and last corrections share one): per lane of a vmap, each
+    # lane's answer is the answer of a static `max_iters` of its own budget. Random
+    # chunks of the planar arm aimed through spheres, budgets 1 and 3 (most lanes stop
+    # on the budget), without the fallbacks (which have budgets of their own). float64,
+    # so that the two compilations agree to rounding (1e-9 on O(0.1) corrections after a
+    # few iterations).
+    pred = _PlanarTwoJointArm()
+    config = jaxsafe.SafetyConfig(gamma=0.5, d_safe=0.01)
+    n = 12
+    actions, p0, centers, _ = _planar_arm_chunks(pred, 5, n)
+    radii = np.full((n, 1), 0.02)
+    args = tuple(map(jnp.asarray, (actions, p0, centers, radii)))
+    budgets = np.where(np.arange(n) % 2 == 0, 1, 3)
+
+    def one(a, p, c, r, budget):
+        spheres = jaxsafe.Spheres(c[None], r)
+        return jaxsafe.correct(
+            a, p, spheres, config, pred, method=name, max_iters=budget, polish=False
+        )
+
+    traced = jax.jit(jax.vmap(one))(*args, jnp.asarray(budgets, jnp.int32))
+    for b in (1, 3):
+        static = jax.jit(jax.vmap(lambda a, p, c, r, b=b: one(a, p, c, r, b)))(*args)
+        lanes = budgets == b
+        for field in ("status", "iterations"):
+            np.testing.assert_array_equal(
+                np.asarray(getattr(traced, field))[lanes], np.asarray(getattr(static, field))[lanes]
+            )
+        np.testing.assert_allclose(
+            np.asarray(traced.delta)[lanes], np.asarray(static.delta)[lanes], atol=1e-9
+        )
+    assert np.all(np.asarray(traced.iterations) <= budgets)
+    assert np.any(np.asarray(traced.status) != Status.SUCCESS)  # some lanes ran out
+
+
+def test_a_traced_budget_is_checked():
+    a = jnp.zeros((10, 7))
+    spheres = jaxsafe.Spheres([[0.05, 0.0, 0.0]], [0.02])
+    config = jaxsafe.SafetyConfig()
+    with pytest.raises(ValueError, match="int scalar array"):
+        jaxsafe.correct(
+            a,
+            jnp.zeros(3),
+            spheres,
+            config,
+            jaxsafe.SingleIntegrator(),
+            method="sqp",
+            max_iters=jnp.asarray(2.0),
+        )
+    with pytest.raises(ValueError, match="static budget"):
+        jaxsafe.correct(
+            a,
+            jnp.zeros(3),
+            spheres,
+            config,
+            jaxsafe.SingleIntegrator(),
+            method="interior",
+            max_iters=jnp.asarray(2),
+        )

@@ -122,7 +122,10 @@ def _host_stack(trees):
 def _programs(base, begin, segment, has_context, keep_rows, devices, block):
     """(begin_fn, segment_fn, select_fn, sharding) over one group of G worlds, cached
     across calls so that pools of any composition share the executables."""
-    key = (id(base), begin, segment, has_context, keep_rows, tuple(devices), block)
+    # Envs that name the static parts their functions read (`program_key`) share the
+    # programs across pools: a method's pools per suite or per cell trace and compile once.
+    env_key = getattr(base, "program_key", None) or id(base)
+    key = (env_key, begin, segment, has_context, keep_rows, tuple(devices), block)
     if key in _PROGRAMS:
         _PROGRAMS.move_to_end(key)
         return _PROGRAMS[key][1:]

@@ -251,6 +251,20 @@ def _clearances(env, state, config):
     return jnp.min(ee), jnp.min(arm)
 
 
+_EPISODE_FNS: dict = {}  # (id(policy), methods, protocol) -> (policy, begin, segment)
+
+
+def _episode_fns_of(policy, methods: Sequence[str], protocol: Protocol):
+    """`_episode_fns`, the same functions for the same (policy, methods, protocol): the
+    pool's compiled programs are keyed by them, so a method's pools share one."""
+    key = (id(policy), tuple(methods), protocol)
+    if key not in _EPISODE_FNS or _EPISODE_FNS[key][0] is not policy:
+        if len(_EPISODE_FNS) >= 8:
+            _EPISODE_FNS.pop(next(iter(_EPISODE_FNS)))
+        _EPISODE_FNS[key] = (policy, *_episode_fns(policy, methods, protocol))
+    return _EPISODE_FNS[key][1:]
+
+
 def _episode_fns(policy, methods: Sequence[str], protocol: Protocol):
     """`begin` and `segment` of `jaxsafe.bench.pool.run` for `methods` (module doc).
 
@@ -443,7 +457,7 @@ def run_cells(
         jnp.asarray([c.obstacle_free for _, c in cells]),
         jnp.asarray([methods.index(m) for m, _ in cells], jnp.int32),
     )
-    begin, segment = _episode_fns(policy, methods, protocol)
+    begin, segment = _episode_fns_of(policy, methods, protocol)
     timing: dict = {}
     outcomes, rows = pool.run(
         envs,

@@ -153,18 +153,18 @@ def _measures(prob, predictor, mode, delta, lam):
     return problem.violation(g, delta, lo, hi), problem.kkt(delta, lam, g, jac, lo, hi)
 
 
-def _solve(opts, actions, p0, obstacles, config, predictor, init, bound, polish_on):
+def _solve(opts, actions, p0, obstacles, config, predictor, init, bound, polish_on, budget):
     # Full-precision matmuls: a GPU's default for float32 (TF32, 10-bit mantissa) leaves
     # errors near 1e-3 relative in the linearisations, far above the KKT tolerances, and the
     # test then fails on instances it passes on the CPU. No effect on CPUs.
     with jax.default_matmul_precision("highest"):
         return _solve_at_full_precision(
-            opts, actions, p0, obstacles, config, predictor, init, bound, polish_on
+            opts, actions, p0, obstacles, config, predictor, init, bound, polish_on, budget
         )
 
 
 def _solve_at_full_precision(
-    opts, actions, p0, obstacles, config, predictor, init, bound, polish_on
+    opts, actions, p0, obstacles, config, predictor, init, bound, polish_on, budget
 ):
     dtype = actions.dtype
     h = actions.shape[0]
@@ -274,11 +274,12 @@ def _solve_at_full_precision(
         pick = lambda new, old: jnp.where(better, new, old)  # noqa: E731
         return pick(d2, delta), pick(l2, lam), iters + it2, pick(v2, viol), pick(k2, kkt)
 
-    def primary(p, pred, z0, reg, on):
+    def primary(p, pred, z0, reg, on, limit):
+        # A traced budget (a float here, as the switch) reaches the method's loop.
+        extra = {} if limit is None else {"budget": limit.astype(jnp.int32)}
         if on_model:  # its fallbacks run inside, on its model: they take the switch
-            out = solver(p, pred, opts, z0[0], z0[1], tol, feas_tol, reg, polish_on=on > 0)
-        else:
-            out = solver(p, pred, opts, z0[0], z0[1], tol, feas_tol, reg)
+            extra["polish_on"] = on > 0
+        out = solver(p, pred, opts, z0[0], z0[1], tol, feas_tol, reg, **extra)
         if opts.method.measures_itself:
             return out
         return out + _measures(p, pred, opts.mode, out[0], out[1])
@@ -339,18 +340,19 @@ def _solve_at_full_precision(
     def run(z0, *args):
         p = problem.Problem(*args[:-1])
         pred = rebuild(p.predictor_leaves)
-        reg, on = args[-1]
-        out = primary(p, pred, z0, reg, on if opts.polish else jnp.zeros_like(on))
+        reg, on, limit = args[-1]
+        out = primary(p, pred, z0, reg, on if opts.polish else jnp.zeros_like(on), limit)
         if opts.polish and opts.diff != "unrolled":
             ok = (out[3] <= feas_tol) & (out[4] <= tol)
             out = fallback(~ok & (on > 0), tuple(out), tuple(args[:-1]))
         return out[:2], out[2:]
 
-    # The forward solve's own data after the problem's: SQP's regulariser and the traced
-    # switch of the fallbacks (1: run them where needed; a float, so that the implicit
-    # derivative's cotangents stay plain zeros).
+    # The forward solve's own data after the problem's: SQP's regulariser, the traced
+    # switch of the fallbacks (1: run them where needed) and the traced budget if any
+    # (floats, so that the implicit derivative's cotangents stay plain zeros).
     on = jnp.ones((), dtype) if polish_on is None else jnp.asarray(polish_on, dtype)
-    args = tuple(prob) + ((reg, jax.lax.stop_gradient(on)),)
+    limit = None if budget is None else jax.lax.stop_gradient(jnp.asarray(budget, dtype))
+    args = tuple(prob) + ((reg, jax.lax.stop_gradient(on), limit),)
     z0 = (delta0, lam0)
     if opts.diff == "implicit":
         # Positional array pytrees only: jaxopt would trace keyword defaults.
@@ -487,7 +489,11 @@ def correct(
         Lagrangian otherwise), "sqp", "auglag", "interior", "linearized", or an options
         object (`jaxsafe.solvers.SQP(...)`, `AugLag(...)`, `Interior(...)`,
         `Linearized(...)`). Static. See docs/solvers.md for how they compare.
-      max_iters: the method's iteration budget (static), overriding its options' default.
+      max_iters: the method's iteration budget, overriding its options' default: an int
+        (static), or an int scalar array (traced, at most the options' `max_iters`), so
+        that solves which differ only in their budget share one program (the sampler's
+        guidance and last corrections with the sequential linearisation). The interior
+        point takes a static budget only.
       init: a previous `Correction` (delta and multipliers) to warm-start from, e.g. the
         previous Euler step's. Same H, K and mode.
       action_bound: () or (3,) > 0: |a[:, :3] + delta| <= action_bound, action units.
@@ -507,7 +513,10 @@ def correct(
     """
     _validate(actions, p0, obstacles, config, predictor, mode, diff, action_bound, init)
     options = resolve_method(method, predictor)
-    if max_iters is not None:
+    budget = None
+    if isinstance(max_iters, (jax.Array, np.ndarray)):
+        budget = _traced_budget(max_iters, options)
+    elif max_iters is not None:
         problem.check_positive_int("max_iters", max_iters)
         options = dataclasses.replace(options, max_iters=int(max_iters))
     options = options.resolved(action_bound is not None)
@@ -537,7 +546,25 @@ def correct(
         init,
         bound,
         polish_on,
+        budget,
     )
+
+
+def _traced_budget(max_iters, options) -> jax.Array:
+    """`correct`'s array `max_iters`, checked: an int scalar for a method that takes one."""
+    if jnp.shape(max_iters) != () or not jnp.issubdtype(max_iters.dtype, jnp.integer):
+        raise ValueError(
+            "max_iters must be a positive int or an int scalar array; got "
+            f"{max_iters.dtype} {jnp.shape(max_iters)}"
+        )
+    if options.banded:
+        raise ValueError(
+            "method='interior' takes a static budget (a Python int max_iters): its batched "
+            "kernel sizes its lanes' loops at compile time"
+        )
+    if _checks.is_concrete(max_iters):
+        problem.check_positive_int("max_iters", int(max_iters))
+    return max_iters
 
 
 def _polish_switch(polish) -> tuple[bool, jax.Array | None]:

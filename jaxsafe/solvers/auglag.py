@@ -57,7 +57,7 @@ class _AlState(NamedTuple):
     k: jax.Array
 
 
-def solve(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg):
+def solve(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg, budget=None):
     del reg
     lo, hi = problem.box(prob)
     mode = opts.mode
@@ -133,6 +133,6 @@ def solve(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg):
         jnp.asarray(False),
         jnp.int32(0),
     )
-    state = problem.iterate(outer, state, opts)
+    state = problem.iterate(outer, state, opts, budget=budget)
     m = lam0.shape[0]
     return state.delta, state.lam[:m], state.iterations

@@ -134,7 +134,9 @@ def solver(correct):
     return functools.partial(solve, correct)
 
 
-def solve(correct, prob, predictor, opts, delta0, lam0, tol, feas_tol, reg, polish_on=True):
+def solve(
+    correct, prob, predictor, opts, delta0, lam0, tol, feas_tol, reg, polish_on=True, budget=None
+):
     """Rounds of (linearise at a + delta, test, solve on the model, step); -> (delta, lam,
     linearisations, violation, KKT residual) at the last point linearised, which is the
     answer: `opts.max_iters` linearisations, the last of which only measures. The step to
@@ -231,6 +233,6 @@ def solve(correct, prob, predictor, opts, delta0, lam0, tol, feas_tol, reg, poli
         jnp.asarray(False),
         jnp.int32(0),
     )
-    state = problem.iterate(step, state, opts)
+    state = problem.iterate(step, state, opts, budget=budget)
     delta, lam, viol, kkt = state.measured
     return delta, lam, state.iterations, viol, kkt

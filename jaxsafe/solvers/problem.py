@@ -308,8 +308,9 @@ def merit_search(values, direction_derivative):
     return jnp.where(jnp.any(ok), first, best)
 
 
-def iterate(step, state, opts, max_live=0):
-    """Applies `step` until the KKT test passes or `opts.max_iters` steps.
+def iterate(step, state, opts, max_live=0, budget=None):
+    """Applies `step` until the KKT test passes or `opts.max_iters` steps (or `budget`, a
+    traced int scalar at most that, where given: the same program for any budget).
 
     `step(state) -> (proposal, ok)`: ok is the test at `state`, proposal the next iterate.
     Where ok, `state` is the answer and is kept as it is (with its multipliers), `done` is
@@ -333,8 +334,13 @@ def iterate(step, state, opts, max_live=0):
     its own steps, so a loop may be resumed (or continued on a subset of the lanes).
     """
 
+    limit = opts.max_iters
+    if budget is not None:  # an unconverged answer reports the budget it had
+        limit = jnp.minimum(budget, opts.max_iters)
+        state = state._replace(iterations=jnp.minimum(state.iterations, limit))
+
     def live(s):
-        return ~s.done & (s.k < opts.max_iters)
+        return ~s.done & (s.k < limit)
 
     def advance(s):
         proposal, ok = step(s)

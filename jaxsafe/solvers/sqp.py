@@ -115,7 +115,7 @@ class _SqpState(NamedTuple):
     k: jax.Array
 
 
-def solve(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg):
+def solve(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg, budget=None):
     lo, hi = problem.box(prob)
     mode = opts.mode
     n = delta0.size
@@ -190,7 +190,7 @@ def solve(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg):
         jnp.asarray(False),
         jnp.int32(0),
     )
-    state = problem.iterate(step, state, opts)
+    state = problem.iterate(step, state, opts, budget=budget)
     return state.delta, state.lam[: lam0.shape[0]], state.iterations
 
 

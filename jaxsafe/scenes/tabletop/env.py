@@ -517,6 +517,13 @@ class Tabletop:
         return self.spec.step_limit
 
     @property
+    def program_key(self) -> tuple:
+        """The static parts that `reset`, `step` and the predictor read (the model and
+        params are data): scenarios with equal keys run one compiled program, whichever
+        of them traced it (`jaxsafe.bench.pool`)."""
+        return (Tabletop, self.index, self.controller, self.substeps)
+
+    @property
     def num_objects(self) -> int:
         return len(self.spec.objects)
 
