@@ -31,6 +31,7 @@ __all__ = [
     "Mode",
     "ArmTrajectory",
     "arm_barrier_values",
+    "arm_barrier_jacobian",
 ]
 
 Mode = Literal["trajectory", "single_step"]
@@ -147,6 +148,83 @@ def barrier_derivatives(
         jax.vmap(jax.jacfwd(point))(positions),
         jax.vmap(jax.jacfwd(jax.jacfwd(point)))(positions),
     )
+
+
+def arm_barrier_jacobian(
+    traj: ArmTrajectory,
+    tangents: ArmTrajectory,
+    obstacles: geometry.Spheres,
+    config: SafetyConfig,
+) -> tuple[jax.Array, jax.Array]:
+    """Whole-arm barrier values and their Jacobian in some n parameters (the chunk's).
+
+    Every barrier is pointwise in the trajectory: B_j of the end effector depends on ee_j
+    alone, a link's on its capsule at j (and its radius), a box's on its pose at j (and
+    its half-sizes). So the barriers' derivatives in their own few inputs (forward mode,
+    3 to 15 directions per barrier) chained with the trajectory's derivatives give the
+    Jacobian for a fraction of forward mode through the distances in n directions (for
+    the arm's 12 rows, about a quarter at n = 30).
+
+    Args:
+      traj: the trajectory (H+1 points, L capsules, C boxes or none).
+      tangents: an `ArmTrajectory` of its derivatives: each leaf with a trailing axis n
+        (d leaf / d parameters), e.g. `jax.jacfwd` of a predictor, flattened.
+      obstacles: K spheres. config: the safety parameters.
+    Returns:
+      values (H+1, (1+L+C) K) metres, laid out as `barrier_values`, and their Jacobian
+      (H+1, (1+L+C) K, n).
+    """
+
+    def ee_point(p):
+        return barrier_values(p[None], obstacles, config)[0]
+
+    def chain(grad, tangent):
+        # sum over a barrier's input components c of dB/dc * dc/dparams, as broadcast
+        # products (XLA's CPU dot for these tiny batched matrices is slower).
+        return sum(grad[..., c, None] * tangent[..., c, :] for c in range(grad.shape[-1]))
+
+    ee_val = barrier_values(traj.ee, obstacles, config)  # (H+1, K)
+    ee_grad = jax.vmap(jax.jacfwd(ee_point))(traj.ee)  # (H+1, K, 3)
+    rows_val = [ee_val[:, None]]
+    rows_jac = [chain(ee_grad, tangents.ee[:, None])[:, None]]  # (H+1, 1, K, n)
+
+    def with_grad(f, argnums):
+        def both(*args):
+            return f(*args), jax.jacfwd(f, argnums=argnums)(*args)
+
+        return both
+
+    capsule = with_grad(geometry.capsule_sphere_distance, (0, 1, 2))
+    per_k = jax.vmap(capsule, in_axes=(None, None, None, 0, 0))
+    per_l = jax.vmap(per_k, in_axes=(0, 0, 0, None, None))
+    per_j = jax.vmap(per_l, in_axes=(0, 0, None, None, None))
+    d, (ga, gb, gr) = per_j(traj.seg_a, traj.seg_b, traj.radii, obstacles.centers, obstacles.radii)
+    rows_val.append(d - config.d_safe)  # (H+1, L, K)
+    rows_jac.append(
+        chain(ga, tangents.seg_a[:, :, None])
+        + chain(gb, tangents.seg_b[:, :, None])
+        + gr[..., None] * tangents.radii[None, :, None, :]
+    )
+    if traj.box_center is not None:
+        box = with_grad(geometry.box_sphere_distance, (0, 1, 2))
+        per_k = jax.vmap(box, in_axes=(None, None, None, 0, 0))
+        per_c = jax.vmap(per_k, in_axes=(0, 0, 0, None, None))
+        per_j = jax.vmap(per_c, in_axes=(0, 0, None, None, None))
+        d, (gc, grot, gh) = per_j(
+            traj.box_center, traj.box_rot, traj.box_half, obstacles.centers, obstacles.radii
+        )
+        rot_t = tangents.box_rot
+        rows_val.append(d - config.d_safe)  # (H+1, C, K)
+        rows_jac.append(
+            chain(gc, tangents.box_center[:, :, None])
+            + chain(
+                grot.reshape(grot.shape[:-2] + (9,)), rot_t.reshape(rot_t.shape[:2] + (1, 9, -1))
+            )
+            + chain(gh, tangents.box_half[None, :, None])
+        )
+    values = jnp.concatenate(rows_val, axis=1)
+    jac = jnp.concatenate(rows_jac, axis=1)
+    return values.reshape(values.shape[0], -1), jac.reshape(jac.shape[0], -1, jac.shape[-1])
 
 
 def chain_weights(gamma: jax.Array) -> tuple[jax.Array, jax.Array]:

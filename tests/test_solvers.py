@@ -1033,3 +1033,79 @@ def test_a_traced_budget_is_checked():
             method="interior",
             max_iters=jnp.asarray(2),
         )
+
+
+class _BentArmWithBox:
+    """An `ArmTrajectory` predictor nonlinear in the actions (no MJX): the end effector
+    integrates tanh of the actions, three capsules hang off it along directions that turn
+    with the path, their radii and a carried box's half-sizes depend on the chunk's mean
+    action, and the box turns about z with the accumulated motion. Every leaf moves with
+    the actions, so each term of the chained Jacobian is exercised."""
+
+    def __call__(self, actions, p0):
+        step = 0.05 * jnp.tanh(actions[:, :3])
+        ee = jnp.concatenate([p0[None], p0[None] + jnp.cumsum(step, axis=0)])
+        angle = jnp.concatenate([jnp.zeros(1, ee.dtype), jnp.cumsum(3.0 * step[:, 0])])
+        direction = jnp.stack([jnp.cos(angle), jnp.sin(angle), 0.3 * jnp.ones_like(angle)], -1)
+        lengths = jnp.asarray([0.05, 0.1, 0.2], ee.dtype)
+        seg_a = ee[:, None] + lengths[None, :, None] * direction[:, None]
+        seg_b = ee[:, None] + 2.0 * lengths[None, :, None] * direction[:, None]
+        mean = jnp.mean(actions[:, :3])
+        c, s = jnp.cos(angle), jnp.sin(angle)
+        zero, one = jnp.zeros_like(angle), jnp.ones_like(angle)
+        rot = jnp.stack(
+            [
+                jnp.stack([c, -s, zero], -1),
+                jnp.stack([s, c, zero], -1),
+                jnp.stack([zero, zero, one], -1),
+            ],
+            -2,
+        )
+        return jaxsafe.ArmTrajectory(
+            ee=ee,
+            seg_a=seg_a,
+            seg_b=seg_b,
+            radii=jnp.asarray([0.02, 0.03, 0.015], ee.dtype) * (1.0 + 0.1 * jnp.tanh(mean)),
+            box_center=(ee - jnp.asarray([[0.0, 0.0, 0.06]], ee.dtype))[:, None],
+            box_rot=rot[:, None],
+            box_half=(jnp.asarray([0.04, 0.03, 0.02], ee.dtype) * (1.0 + 0.2 * jnp.tanh(mean)))[
+                None
+            ],
+        )
+
+
+def test_arm_linearisation_is_forward_mode_through_the_residuals(x64):
+    # `problem.linearize` chains the predictor's Jacobian with each barrier's derivatives
+    # in its own capsule or box (`barriers.arm_barrier_jacobian`); it must equal forward
+    # mode through the residuals in all 3H directions, for random chunks and obstacles
+    # near the arm (inside the margins too), both modes, both distance models. float64:
+    # the two differ in the order of the same products' sums (1e-12 on O(1) entries).
+    from jaxsafe.solvers import problem
+
+    pred = _BentArmWithBox()
+    rng = np.random.default_rng(4)
+    for trial in range(6):
+        actions = jnp.asarray(rng.normal(0.0, 1.0, (10, 7)))
+        p0 = jnp.asarray(rng.uniform(-0.2, 0.2, 3))
+        path = pred(actions, p0)
+        near = np.asarray(path.seg_b[rng.integers(0, 11, 3), rng.integers(0, 3, 3)])
+        spheres = jaxsafe.Spheres(near + rng.normal(0.0, 0.03, (3, 3)), rng.uniform(0.01, 0.05, 3))
+        config = jaxsafe.SafetyConfig(
+            gamma=0.7, d_safe=0.01, distance="exact" if trial % 2 else "approximate"
+        )
+        prob = problem.Problem(actions, p0, spheres, config, [], None)
+        delta = jnp.asarray(rng.normal(0.0, 0.1, (10, 3)))
+        for mode in ("trajectory", "single_step"):
+            g, jac = jax.jit(
+                lambda d, mode=mode, prob=prob: problem.linearize(prob, pred, mode, d)
+            )(delta)
+            want = jax.jacfwd(
+                lambda d, mode=mode, prob=prob: problem.residuals(prob, pred, mode, d)
+            )(delta)
+            np.testing.assert_allclose(
+                np.asarray(g), np.asarray(problem.residuals(prob, pred, mode, delta)), atol=1e-12
+            )
+            np.testing.assert_allclose(
+                np.asarray(jac), np.asarray(want).reshape(jac.shape), atol=1e-10
+            )
+            assert float(np.max(np.abs(np.asarray(jac)))) > 0.01  # steps of 0.05 m per unit

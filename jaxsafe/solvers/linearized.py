@@ -60,6 +60,7 @@ class Linearized:
     max_iters: int = 20
     inner: Any = auglag.AugLag()
     unsafe_start_rounds: int = 3
+    inner_fallbacks: bool = True
 
     def resolved(self, has_bound: bool) -> Linearized:
         return dataclasses.replace(self, inner=self.inner.resolved(has_bound))
@@ -193,7 +194,9 @@ def solve(
             method=opts.method.inner,
             init=start,
             action_bound=prob.bound,
-            polish=jnp.asarray(polish_on) & ~unsafe_start,
+            polish=(jnp.asarray(polish_on) & ~unsafe_start)
+            if opts.method.inner_fallbacks
+            else False,
             tol=tol,
             feas_tol=feas_tol,
         )

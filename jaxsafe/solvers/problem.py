@@ -196,12 +196,19 @@ def linearize(prob, predictor, mode, delta, full=False):
 
     shape = jax.eval_shape(lambda: predictor(shifted(prob, delta), prob.p0))
     if not isinstance(shape, jax.ShapeDtypeStruct):
-        # Not points (an arm predictor's `ArmTrajectory`: link capsules as well): the
-        # barriers are not pointwise in one (H+1, 3) array, so J comes from jacfwd of g
-        # itself; no position Hessian (`lagrangian_hessian` then gives the identity).
-        g = residuals(prob, predictor, mode, delta)
-        jac = jax.jacfwd(lambda x: residuals(prob, predictor, mode, x))(delta)
-        jac = jac.reshape(g.shape[0], delta.size)
+        # Not points (an arm predictor's `ArmTrajectory`: link capsules as well): each
+        # barrier is pointwise in its own capsule or box, so the predictor's Jacobian is
+        # chained with the barriers' local derivatives (`arm_barrier_jacobian`); no
+        # position Hessian (`lagrangian_hessian` then gives the identity).
+        n = delta.size
+        tangents, traj = jax.jacfwd(positions_of, has_aux=True)(delta)
+        tangents = jax.tree_util.tree_map(
+            lambda t, x: t.reshape(jnp.shape(x) + (n,)), tangents, traj
+        )
+        values, jac_b = barriers.arm_barrier_jacobian(traj, tangents, prob.obstacles, prob.config)
+        gamma = prob.config.gamma
+        g = barriers.residuals_from_barriers(values, gamma, mode).reshape(-1)
+        jac = barriers.residuals_from_barriers(jac_b, gamma, mode).reshape(g.shape[0], n)
         return (g, jac, None, None, None) if full else (g, jac)
     jac_p, positions = jax.jacfwd(positions_of, has_aux=True)(delta)
     values, barrier_jvp = jax.linearize(
