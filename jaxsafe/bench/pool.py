@@ -303,6 +303,7 @@ def run(
                 fresh = begin_fn(*inputs[g])
                 carry[g] = select_fn(jax.device_put(restart, sharding), fresh, carry[g])
         took = time.perf_counter() - clock
+        bar.set_postfix(round_s=f"{took:.1f}", busy_groups=len(busy), refresh=True)
         if times["first_round"] == 0.0:
             times["first_round"] = took
         else:
