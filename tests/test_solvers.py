@@ -933,15 +933,18 @@ def test_linearized_solves_a_nonlinear_predictor_as_slsqp_does(x64):
 
 
 def test_linearized_rounds_take_the_fallbacks_switch(x64):
-    # The sequential linearisation runs its fallbacks inside its rounds, on its model, so
-    # `polish` must reach those inner solves: off (the sampler's guidance steps), no
-    # fallback runs anywhere; per lane, a traced switch gives each lane the answer its
-    # switch names. A chunk whose start is inside a margin runs its rounds without them
-    # whatever the switch (no fallback can make its chain hold). The inner augmented
-    # Lagrangian gets 1 outer iteration, so that its fallbacks have work to do.
+    # With `inner_fallbacks`, the sequential linearisation runs its fallbacks inside its
+    # rounds, on its model, so `polish` must reach those inner solves: off (the
+    # sampler's guidance steps), no fallback runs anywhere; per lane, a traced switch
+    # gives each lane the answer its switch names. A chunk whose start is inside a
+    # margin runs its rounds without them whatever the switch (no fallback can make its
+    # chain hold). The inner augmented Lagrangian gets 1 outer iteration, so that its
+    # fallbacks have work to do.
     pred = _PlanarTwoJointArm()
     config = jaxsafe.SafetyConfig(gamma=0.5, d_safe=0.01)
-    method = jaxsafe.solvers.Linearized(inner=jaxsafe.solvers.AugLag(max_iters=1))
+    method = jaxsafe.solvers.Linearized(
+        inner=jaxsafe.solvers.AugLag(max_iters=1), inner_fallbacks=True
+    )
     n = 16
     actions, p0, centers, path = _planar_arm_chunks(pred, 3, n)
     centers[:3] = path[:3, 0] * np.asarray([1.0, 1.0, 0.0])  # three starts inside a margin

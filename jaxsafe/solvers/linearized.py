@@ -48,6 +48,11 @@ class Linearized:
         (START_UNSAFE, where the chain's first row cannot hold and no round passes the
         test): its answer is a best effort, and under vmap the batch would otherwise wait
         for its full budget.
+      inner_fallbacks: run the fallbacks (SQP from the model's answer, then from zero) on
+        each round's model where its solve did not converge (off by default: the next
+        round re-linearises and continues from the answer, and under vmap a fallback pass
+        holds the whole batch; docs/solvers.md has the measurements). The last fallback
+        on the true predictor (`problem.restore`) runs either way.
     """
 
     name: ClassVar[str] = "linearized"
@@ -60,7 +65,7 @@ class Linearized:
     max_iters: int = 20
     inner: Any = auglag.AugLag()
     unsafe_start_rounds: int = 3
-    inner_fallbacks: bool = True
+    inner_fallbacks: bool = False
 
     def resolved(self, has_bound: bool) -> Linearized:
         return dataclasses.replace(self, inner=self.inner.resolved(has_bound))
@@ -68,6 +73,10 @@ class Linearized:
     def validate(self) -> None:
         problem.check_positive_int("Linearized.max_iters", self.max_iters)
         problem.check_positive_int("unsafe_start_rounds", self.unsafe_start_rounds)
+        if not isinstance(self.inner_fallbacks, bool):
+            raise ValueError(
+                f"Linearized.inner_fallbacks must be a bool; got {self.inner_fallbacks!r}"
+            )
         if getattr(self.inner, "banded", True) or getattr(self.inner, "model_fallbacks", False):
             raise ValueError(
                 "Linearized.inner must be a dense method's options (AugLag(...) or SQP(...)); "
