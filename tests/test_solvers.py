@@ -514,7 +514,9 @@ def test_validation_names_the_argument():
         (dict(diff="magic"), "diff"),
         (dict(polish=jnp.ones(2, bool)), "polish"),
         (dict(method=jaxsafe.solvers.Linearized(inner=jaxsafe.solvers.Interior())), "inner"),
+        (dict(method=jaxsafe.solvers.Linearized(inner_fallbacks="yes")), "inner_fallbacks"),
         (dict(polish="yes"), "polish"),
+        (dict(max_iters=jnp.asarray(0)), "max_iters"),
     ]
     for change, name in cases:
         call = dict(actions=actions, p0=p0, obstacles=obstacles, config=config, predictor=predictor)
