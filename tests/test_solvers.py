@@ -1014,29 +1014,19 @@ def test_a_traced_budget_is_the_static_one(x64, name):
     assert np.any(np.asarray(traced.status) != Status.SUCCESS)  # some lanes ran out
 
 
-def test_a_traced_budget_is_checked():
-    a = jnp.zeros((10, 7))
-    spheres = jaxsafe.Spheres([[0.05, 0.0, 0.0]], [0.02])
-    config = jaxsafe.SafetyConfig()
-    with pytest.raises(ValueError, match="int scalar array"):
+@pytest.mark.parametrize(
+    ("method", "budget", "match"),
+    [("sqp", jnp.asarray(2.0), "int scalar array"), ("interior", jnp.asarray(2), "static budget")],
+)
+def test_a_traced_budget_is_checked(method, budget, match):
+    args = (jnp.zeros((10, 7)), jnp.zeros(3), jaxsafe.Spheres([[0.05, 0.0, 0.0]], [0.02]))
+    with pytest.raises(ValueError, match=match):
         jaxsafe.correct(
-            a,
-            jnp.zeros(3),
-            spheres,
-            config,
+            *args,
+            jaxsafe.SafetyConfig(),
             jaxsafe.SingleIntegrator(),
-            method="sqp",
-            max_iters=jnp.asarray(2.0),
-        )
-    with pytest.raises(ValueError, match="static budget"):
-        jaxsafe.correct(
-            a,
-            jnp.zeros(3),
-            spheres,
-            config,
-            jaxsafe.SingleIntegrator(),
-            method="interior",
-            max_iters=jnp.asarray(2),
+            method=method,
+            max_iters=budget,
         )
 
 
