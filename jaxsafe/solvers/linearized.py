@@ -8,10 +8,11 @@ linearises the predictor once per round, around the current answer a_r = a + del
   P_r(a') = P(a_r) + dP/da(a_r) (a' - a_r)[:, :3]      every output leaf (link capsules too),
 
 keeps the barriers nonlinear, and solves the correction on that model with an inner method
-(its fallbacks included, all on the model, where a rollout is a matrix product). The next
-round linearises at the answer. P_r agrees with P in value and first derivative at a_r, so
-the KKT test of the true problem at (delta_r, lam_r) is the model's at that point: a round
-measures the previous answer on the true problem and stops where it passes. A fixed point
+(with `inner_fallbacks` its fallbacks too, all on the model, where a rollout is a matrix
+product). The next round linearises at the answer. P_r agrees with P in value and first
+derivative at a_r, so the KKT test of the true problem at (delta_r, lam_r) is the model's
+at that point: a round measures the previous answer on the true problem and stops where
+it passes. A fixed point
 is a KKT point of the true problem, and implicit differentiation uses the true
 predictor's optimality conditions (`jaxsafe.solvers.api`).
 
