@@ -44,8 +44,8 @@ export PYTHONPATH=/tmp/site:$PWD
 if ! python3 -c "import mujoco.mjx, jaxopt, tqdm" 2>/dev/null; then
   timeout 120 python3 -m pip install -q --no-index --no-deps --target /tmp/site .whl/*.whl 2>&1 | tail -3
 fi
-# Equal-sized pools of a method (its suites) trace one program: compile it once per call,
-# and once per warm machine.
+# A method's pools (its suites) share one program in the process; the persistent cache
+# keeps it for the next call on a warm machine.
 export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
 export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
 run() {  # run METHOD EXECUTE [extra options]

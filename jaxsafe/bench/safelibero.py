@@ -821,11 +821,11 @@ def run(
     """Every method on its cells (`jobs`), one pool (one compiled program) per method, or,
     with `fused`, every method's cells in one pool and one program (the smoke preset:
     one compilation; its time per chunk is not a method's). `group="suite"` splits each
-    method into one pool per suite (results written per suite; equal-sized pools of a
-    method trace the same program, which JAX's persistent compilation cache, if enabled,
-    compiles once). `group="scenario"` runs one pool per cell (written per cell; for
-    methods whose chunks take seconds, such as trajectory_arm on the GPU, so that a run
-    stopped at a time limit keeps every finished cell).
+    method into one pool per suite (results written per suite; a method's pools share
+    one compiled program in the process, `Tabletop.program_key`). `group="scenario"`
+    runs one pool per cell (written per cell; for methods whose chunks take seconds, such
+    as trajectory_arm on the GPU, so that a run stopped at a time limit keeps every
+    finished cell).
 
     Cells whose row is in `done` (same method, scenario, setting, execute, episodes, seed
     and step limit) are skipped (resume). After each pool, `on_method(rows, timings)`
