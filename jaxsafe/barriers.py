@@ -189,8 +189,14 @@ def arm_barrier_jacobian(
     rows_jac = [chain(ee_grad, tangents.ee[:, None])[:, None]]  # (H+1, 1, K, n)
 
     def with_grad(f, argnums):
+        # (value, gradients) in one forward-mode pass: the value rides as jacfwd's aux.
+        def twice(*args):
+            value = f(*args)
+            return value, value
+
         def both(*args):
-            return f(*args), jax.jacfwd(f, argnums=argnums)(*args)
+            grads, value = jax.jacfwd(twice, argnums, has_aux=True)(*args)
+            return value, grads
 
         return both
 

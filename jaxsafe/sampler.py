@@ -391,12 +391,12 @@ def _draw(
     def correction(i, chunk):
         if first == last:
             return solve(chunk)
-        if one_program:
-            if not traced_budget:
-                return solve(chunk, polish=i == last)
-            budget = jnp.where(i == last, full, min(int(guide_iters), full)).astype(jnp.int32)
-            return solve(chunk, polish=i == last, max_iters=budget)
-        return jax.lax.cond(i == last, solve, lambda c: solve(c, **guide), chunk)
+        if not one_program:
+            return jax.lax.cond(i == last, solve, lambda c: solve(c, **guide), chunk)
+        switches = {"polish": i == last}
+        if traced_budget:  # the method's loop clips it to `full`
+            switches["max_iters"] = jnp.where(i == last, full, int(guide_iters)).astype(jnp.int32)
+        return solve(chunk, **switches)
 
     def step(carry, inputs):
         chunk, finite = carry
