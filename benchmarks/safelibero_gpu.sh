@@ -14,7 +14,8 @@
 # bounds the benchmark itself; the wheels' install has its own 120 s. Environment:
 # GROUP=scenario runs one pool per cell (written per cell); SCENARIOS (a glob list,
 # default all) restricts the cells; GUIDE_ITERS sets `--guide-iters` (default auto);
-# PROGRESS=1 shows the progress bar (each segment round's seconds) in $OUT/progress.log.
+# PROGRESS=1 shows the progress bar (each segment round's seconds) in $OUT/progress.log;
+# BLOCK sets `--block` (worlds per compiled call; default the pool's 256).
 #
 # The results are written to build/safelibero/ (ignored, so a warm machine keeps it between
 # calls); a call that finds none there starts from $START (default the committed GPU
@@ -29,6 +30,8 @@ slots=${SLOTS:-25}
 group=${GROUP:-suite}
 scenarios=${SCENARIOS:-*}
 guide=${GUIDE_ITERS:-auto}
+block=()
+[ -n "${BLOCK:-}" ] && block=(--block "$BLOCK")
 progress=--no-progress
 [ "${PROGRESS:-0}" = 1 ] && progress=
 out=${OUT:-/tmp/out}
@@ -52,7 +55,7 @@ run() {  # run METHOD EXECUTE [extra options]
   local m=$1 e=$2
   shift 2
   timeout "$limit" python3 benchmarks/safelibero_mjx.py --methods "$m" --execute "$e" \
-    --episodes 50 --slots "$slots" --group "$group" --scenarios "$scenarios" --guide-iters "$guide" --resume $progress --out-dir "$res" \
+    --episodes 50 --slots "$slots" --group "$group" --scenarios "$scenarios" --guide-iters "$guide" --resume $progress "${block[@]}" --out-dir "$res" \
     --note "GPU, benchmarks/safelibero_gpu.sh $step" "$@" 2>&1 | grep --line-buffered -v "warp" | tee "$out/progress.log" | tail -20
   echo "exit status ${PIPESTATUS[0]} (124: stopped at ${limit} s; call the step again)"
 }

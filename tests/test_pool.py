@@ -114,7 +114,7 @@ def test_rows_are_dropped_unless_kept_and_rounds_are_timed():
     np.testing.assert_array_equal(out["steps"], [[4, 7, 10]])
     # Two one-world groups (slots 2, block 1 on the CPU); episodes of 4 and 7 steps end in
     # the first 7-step round, the third (10 steps) takes two more.
-    assert timing["groups"] == 2 and timing["rounds"] == 2
+    assert timing["groups"] == 2 and timing["rounds"] == 2 and timing["block"] == 1
     assert timing["begin"] > 0 and timing["first_round"] > 0 and timing["round_seconds"] > 0
     with pytest.raises(ValueError, match="episodes"):
         pool.run(envs, 0, _begin, _segment, progress=False)

@@ -116,10 +116,11 @@ def test_resume_skips_finished_cells(monkeypatch):
 
 
 def test_scenario_groups_run_and_write_one_pool_per_cell(monkeypatch):
-    pools = []
+    pools, blocks = [], []
 
     def fake_run_cells(policy, cells, episodes, protocol, **kw):
         pools.append([(m, c.scenario, c.obstacle_free) for m, c in cells])
+        blocks.append(kw["block"])
         return {"seconds": 1.0, "pool": {}}
 
     def fake_summarize(cells, result, protocol):
@@ -138,6 +139,7 @@ def test_scenario_groups_run_and_write_one_pool_per_cell(monkeypatch):
         free_tasks=["spatial_1"],
         group="scenario",
         on_method=lambda r, t: written.append(len(r)),
+        block=3,
     )
     cells = [
         (m, c.scenario, c.obstacle_free)
@@ -145,6 +147,7 @@ def test_scenario_groups_run_and_write_one_pool_per_cell(monkeypatch):
         for c in sl.jobs(m, scen, ["spatial_1"])
     ]
     assert pools == [[c] for c in cells]  # one pool per cell, in the jobs' order
+    assert blocks == [3] * len(cells)  # the worlds per call reach every pool
     assert written == list(range(1, len(cells) + 1))  # the file is written after each cell
     suite = {"spatial_1_level_II": "spatial", "spatial_1_level_I": "spatial"}
     suite["goal_2_level_I"] = "goal"
@@ -170,6 +173,11 @@ def test_bench_cli_parses_the_options():
     for bad in ("0", "x"):
         with pytest.raises(SystemExit):
             parser.parse_args(["--guide-iters", bad])
+    assert args.block is None  # the pool's default
+    assert parser.parse_args(["--block", "512"]).block == 512
+    for bad in ("0", "-2", "x"):
+        with pytest.raises(SystemExit):
+            parser.parse_args(["--block", bad])
 
 
 # The suite's smoke configuration: none and aegis on one level-II scene, one episode of

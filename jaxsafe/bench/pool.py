@@ -206,8 +206,8 @@ def run(
       timing: a dict to fill with this process's wall times (seconds): "begin" (the first
         `begin` of every group, its compilation included), "first_round" (the first
         segment of every group, the segment's compilation included), "rounds" (segment
-        rounds after the first) and "round_seconds" (their total), and "groups" (G-world
-        groups in the pool). The compile time is about first_round minus one later
+        rounds after the first) and "round_seconds" (their total), "groups" (G-world
+        groups in the pool) and "block". The compile time is about first_round minus one later
         round's mean.
     Returns:
       outcomes: {field: (S, episodes)} for `OUTCOMES` of the final states.
@@ -268,7 +268,7 @@ def run(
     inputs = [group_inputs(g) for g in range(n_groups)]
     carry = jax.block_until_ready([begin_fn(*inputs[g]) for g in range(n_groups)])
     times = {"begin": time.perf_counter() - clock, "first_round": 0.0, "rounds": 0}
-    times.update(round_seconds=0.0, groups=n_groups)
+    times.update(round_seconds=0.0, groups=n_groups, block=block)
     bar = tqdm(total=len(jobs), desc=desc, unit="episode", disable=not progress or rank != 0)
     while jobs and np.any(job_of < len(jobs)):
         clock = time.perf_counter()

@@ -427,6 +427,7 @@ def run_cells(
     *,
     progress: bool = True,
     desc: str = "episodes",
+    block: int | None = None,
 ) -> dict[str, Any]:
     """Runs episodes 0..episodes-1 of every (method, cell) in one episode pool.
 
@@ -436,6 +437,8 @@ def run_cells(
         (one method: its own program; `run` calls it per method).
       episodes: E seeded episodes per cell. protocol: the shared settings.
       progress: a tqdm bar over the S x E episodes.
+      block: worlds per device in one compiled call (`jaxsafe.bench.pool.run`; None: its
+        default, 1 on the CPU and 256 on accelerators). Outcomes do not depend on it.
     Returns:
       {"episodes": {field: (S, E) array} for `EPISODE_FIELDS` (status_counts and
        collision_status_counts (S, E, 5), contact_kinds, collision_kinds and
@@ -470,6 +473,7 @@ def run_cells(
         progress=progress,
         desc=desc,
         timing=timing,
+        block=block,
     )
     s, e = len(cells), episodes
     out = {f: np.asarray(outcomes[f]) for f in pool.OUTCOMES}
@@ -817,6 +821,7 @@ def run(
     fused: bool = False,
     group: str = "method",
     progress: bool = True,
+    block: int | None = None,
 ) -> tuple[list[dict], dict]:
     """Every method on its cells (`jobs`), one pool (one compiled program) per method, or,
     with `fused`, every method's cells in one pool and one program (the smoke preset:
@@ -825,7 +830,7 @@ def run(
     one compiled program in the process, `Tabletop.program_key`). `group="scenario"`
     runs one pool per cell (written per cell; for methods whose chunks take seconds, such
     as trajectory_arm on the GPU, so that a run stopped at a time limit keeps every
-    finished cell).
+    finished cell). `block`: worlds per device in one compiled call (`run_cells`).
 
     Cells whose row is in `done` (same method, scenario, setting, execute, episodes, seed
     and step limit) are skipped (resume). After each pool, `on_method(rows, timings)`
@@ -867,7 +872,13 @@ def run(
             continue
         names = "+".join(dict.fromkeys(m for m, _ in cells))
         result = run_cells(
-            policy, cells, episodes, protocol, progress=progress, desc=f"{names} episodes"
+            policy,
+            cells,
+            episodes,
+            protocol,
+            progress=progress,
+            desc=f"{names} episodes",
+            block=block,
         )
         rows += summarize(cells, result, protocol)
         where = _timing_place(cells)
@@ -961,7 +972,26 @@ def add_arguments(parser: Any) -> None:
         help="one pool per method (default), per method and suite (written per suite) or "
         "per cell (written per cell)",
     )
+    parser.add_argument(
+        "--block",
+        type=_positive_int,
+        default=None,
+        help="worlds per device in one compiled call (default: 1 on the CPU, 256 on a GPU); "
+        "a pool of more worlds runs its groups one after another",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        import argparse
+
+        raise argparse.ArgumentTypeError(f"a positive int; got {text!r}")
+    return n
 
 
 def _guide_iters(text: str) -> int | None | str:
@@ -1082,5 +1112,6 @@ def main(
         fused=args.fused or args.smoke,
         group=args.group,
         progress=not args.no_progress,
+        block=args.block,
     )
     return rows
