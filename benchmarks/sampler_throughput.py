@@ -130,9 +130,17 @@ def main(argv=None) -> None:
         default=None,
         help="jaxsafe.correct method of the corrections (default: the sampler's own)",
     )
+    parser.add_argument(
+        "--guide-iters",
+        default="auto",
+        help="guidance budget of the 'trajectory' rows: auto (the solver's default), none "
+        "(the full budget) or N iterations",
+    )
     parser.add_argument("--tag", default=None, help="results name suffix (default: backend)")
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args(argv)
+    guide = args.guide_iters
+    guide = None if guide == "none" else guide if guide == "auto" else int(guide)
 
     fields = _fields()
     rows = []
@@ -144,7 +152,7 @@ def main(argv=None) -> None:
         field = fields[field_name]
 
         def one(key, field=field, method=method):
-            budget = {"guide_iters": None} if method == "trajectory_full" else {}
+            budget = {"guide_iters": None if method == "trajectory_full" else guide}
             if args.solver is not None:
                 budget["solver_options"] = {"method": args.solver}
             return sample_in_setting(field, key, method.removesuffix("_full"), **budget)
@@ -171,6 +179,7 @@ def main(argv=None) -> None:
                 "repeats": repeats,
                 "draws_timed": draws * batch,
                 "corrected_share": corrected,
+                "guide_iters": None if method == "trajectory_full" else guide,
             }
         )
 
@@ -217,13 +226,21 @@ def _report(rows, args) -> str:
     table = (
         f"Chunks per second, per-chunk latency, (in brackets) time relative to unguided and "
         f"the share of draws whose chunk was corrected at some Euler step, on {backend}, "
-        f"corrections by the {args.solver or 'default'} solver; batch 1 over "
+        f"corrections by the {args.solver or 'default'} solver (guidance budget of the "
+        f"trajectory rows: {args.guide_iters}); batch 1 over "
         f"{SINGLE_DRAWS} draws in turn:\n\n" + "\n".join(lines)
     )
     write_results(
         f"sampler_throughput_{tag}",
         {
-            "setting": {"H": H, "d": D, "num_steps": N, "K": 2, "solver": args.solver or "default"},
+            "setting": {
+                "H": H,
+                "d": D,
+                "num_steps": N,
+                "K": 2,
+                "solver": args.solver or "default",
+                "guide_iters": args.guide_iters,
+            },
             "rows": rows,
         },
         table,

@@ -45,10 +45,12 @@ METHODS = ("none", "single_step", "posthoc_trajectory", "trajectory")
 # Solver iterations of the guidance corrections (every scheduled step but the last), by
 # algorithm: the next Euler step absorbs an inexact correction, and the last one, at full
 # budget with its fallbacks, is what makes the chunk safe. The interior point's is its full
-# budget (None): a short budget would have to be differentiated through its iterations
-# (`diff="unrolled"`), which runs it under the plain vmap instead of its batched kernel.
-# docs/solvers.md has the measurements.
+# budget (None): its first iterates from a cold start overshoot (2-16x the converged
+# correction after 1-3 iterations), so a short budget guides the next step badly.
+# docs/sampler.md has the measurements.
 GUIDE_ITERS_BY_METHOD = {"sqp": 3, "auglag": 3, "interior": None, "linearized": None}
+# The methods whose short guidance budget is a traced bound in the last step's program.
+_TRACED_BUDGET = ("interior", "linearized")
 # (H, d) without noise to take them from: pi0.5-LIBERO's horizon and LIBERO's action dims.
 _DEFAULT_SHAPE = (10, 7)
 
@@ -265,14 +267,15 @@ def sample(
         budget. "auto" (default): `GUIDE_ITERS_BY_METHOD` of the solver method (3 for
         the dense methods, the full budget for the interior point); None uses the full
         budget at every step.
-        A short guidance budget is differentiated through its iterations
-        (`diff="unrolled"`); `solver_options["diff"]` applies to the last correction.
-        Guidance corrections run without the fallbacks (`polish`), which serve the last,
-        executed one; at the full budget the two are one solver program, the fallbacks
-        switched on at the last step by a traced flag. With the sequential linearisation
-        (MJX predictors) a short budget is a traced bound in that one program too (one
-        compilation; the guidance derivative is the implicit one, exact where the
-        correction converged). Static.
+        With the dense methods (SQP, AugLag) a short guidance budget is differentiated
+        through its iterations (`diff="unrolled"`); `solver_options["diff"]` applies to
+        the last correction. Guidance corrections run without the fallbacks (`polish`),
+        which serve the last, executed one; at the full budget the two are one solver
+        program, the fallbacks switched on at the last step by a traced flag. With the
+        interior point and the sequential linearisation a short budget is a traced bound
+        in that one program too (one compilation, the batched kernel's layout; the
+        guidance derivative is the implicit one, exact where the correction converged,
+        `Sample.converged`). Static.
     Returns:
       A `Sample`.
     Raises:
@@ -375,12 +378,14 @@ def _draw(
     # With the full budget at every step, guidance and last corrections differ only in
     # the fallbacks, which then take a traced switch: one solver program in the scan,
     # not two (the solver is most of the sampler's compile time).
-    # The sequential linearisation's rounds hold the costly predictor, so its short
-    # guidance budget is a traced bound in that one program instead (an unrolled
-    # derivative would run every round under vmap): its guidance derivative is then the
-    # implicit one, exact where the correction converged (`Sample.converged`).
+    # The interior point's batched kernel and the sequential linearisation's rounds (which
+    # hold the costly predictor) take their short guidance budget as a traced bound in
+    # that one program instead: an unrolled derivative would run the interior point one
+    # chunk at a time under vmap, and every round of the linearisation. Their guidance
+    # derivative is then the implicit one, exact where the correction converged
+    # (`Sample.converged`).
     guide = {"polish": False}
-    traced_budget = guide_iters is not None and options["method"].name == "linearized"
+    traced_budget = guide_iters is not None and options["method"].name in _TRACED_BUDGET
     if guide_iters is not None and not traced_budget:
         guide.update(max_iters=int(guide_iters), diff="unrolled")
     if traced_budget:  # the full budget is the method's own, the static bound

@@ -88,7 +88,9 @@ def test_guidance_and_last_correction_share_one_solver_program():
     """With the full budget at every step (the interior point's default), the guidance
     corrections and the last one differ only in the fallbacks, which take a traced switch:
     "trajectory" then holds the solver once, as the post-hoc method does, rather than once
-    per branch. A short guidance budget is a second program (its own iteration count)."""
+    per branch. The interior point's and the sequential linearisation's short guidance
+    budget is a traced bound in that program; a dense method's is a second program (its
+    own iteration count, differentiated through its iterations)."""
 
     def loops(method, **kw):
         jaxpr = jax.make_jaxpr(lambda k: _sample(method, k, **kw).actions)(jax.random.key(0))
@@ -97,27 +99,41 @@ def test_guidance_and_last_correction_share_one_solver_program():
     once = loops("posthoc_trajectory")
     assert once > 0
     assert loops("trajectory") == once
-    assert loops("trajectory", guide_iters=3) > once
-    # The sequential linearisation's short guidance budget is a traced bound instead.
+    assert loops("trajectory", guide_iters=3) == once
+    sqp = {"solver_options": {"method": "sqp"}}
+    assert loops("trajectory", guide_iters=3, **sqp) > loops("posthoc_trajectory", **sqp)
     lin = {"solver_options": {"method": "linearized"}}
     lin_once = loops("posthoc_trajectory", **lin)
     assert loops("trajectory", guide_iters=2, **lin) == loops("trajectory", **lin) == lin_once
 
 
-def test_linearized_guidance_budget_is_the_euler_loop_with_that_budget():
-    """With the sequential linearisation, `guide_iters` bounds the guidance corrections'
-    rounds (a traced bound in the one program) and the last step keeps the full budget
-    and its fallbacks: the same chunk as the Euler loop written out with those budgets,
-    to float32 rounding of differently fused programs (1e-5 action units on O(1)
-    entries)."""
-    method = solvers.Linearized(max_iters=6)
-    noise = jax.random.normal(jax.random.key(11), (H, D))
+@pytest.mark.parametrize(
+    ("method", "seed", "budget"),
+    [(solvers.Interior(max_iters=12), 1, 3), (solvers.Linearized(max_iters=6), 1, 1)],
+    ids=("interior", "linearized"),
+)
+def test_traced_guidance_budget_is_the_euler_loop_with_that_budget(method, seed, budget):
+    """With the interior point and the sequential linearisation, `guide_iters` bounds the
+    guidance corrections' iterations (rounds) as a traced bound in the one program, and
+    the last step keeps the full budget and its fallbacks: the same chunk as the Euler loop
+    written out with those budgets (static), to float32 rounding of differently fused
+    programs (1e-5 action units on O(1) entries). The budget must bite: the full budget
+    at every step gives another chunk."""
+    noise = jax.random.normal(jax.random.key(seed), (H, D))
     opts = {"method": method}
-    got = jax.jit(
-        lambda: _sample(
-            "trajectory", jax.random.key(0), noise=noise, guide_iters=1, solver_options=opts
-        )
-    )()
+
+    def draw(guide_iters):
+        return jax.jit(
+            lambda: _sample(
+                "trajectory",
+                jax.random.key(0),
+                noise=noise,
+                guide_iters=guide_iters,
+                solver_options=opts,
+            )
+        )()
+
+    got = draw(budget)
 
     @jax.jit
     def written_out():
@@ -132,7 +148,7 @@ def test_linearized_guidance_budget_is_the_euler_loop_with_that_budget():
                 CONFIG,
                 PREDICTOR,
                 method=method,
-                max_iters=None if last else 1,
+                max_iters=None if last else budget,
                 polish=last,
             ).actions
         return chunk
@@ -141,6 +157,9 @@ def test_linearized_guidance_budget_is_the_euler_loop_with_that_budget():
     assert float(jnp.max(jnp.abs(want - noise))) > 0.1  # the field moved the chunk
     np.testing.assert_allclose(np.asarray(got.actions), np.asarray(want), atol=1e-5)
     assert int(got.solver_status[-1]) == int(solvers.Status.SUCCESS)
+    assert not bool(np.all(np.asarray(got.converged)))  # a guidance correction ran out
+    full = draw(None)
+    assert float(jnp.max(jnp.abs(full.actions - got.actions))) > 1e-3
 
 
 def test_no_retrace_on_new_values():

@@ -1014,9 +1014,74 @@ def test_a_traced_budget_is_the_static_one(x64, name):
     assert np.any(np.asarray(traced.status) != Status.SUCCESS)  # some lanes ran out
 
 
+def test_the_interior_points_traced_budget_is_the_static_one(x64, monkeypatch):
+    # The interior point's batched kernel takes a traced budget per lane: in one vmapped
+    # call of random paper instances with per-lane budgets 1, 3 and 6, each lane's answer
+    # is that of a static `max_iters` of its own budget, in the CPU's layout (600 chunks
+    # in 624 padded lanes, compaction stages of 176 and 48 lanes, which gather the lanes
+    # still running under their own bounds) and in the accelerators' (one kernel, no
+    # stages). Without the fallbacks, which have budgets of their own. float64: the
+    # compilations agree to rounding (1e-9 on O(0.1-1) corrections after a few
+    # iterations); a lane stopping on the other side of the KKT tolerance would move far
+    # more.
+    from jaxsafe.solvers import interior as _interior
+
+    instances = ref.make_instances(600, "paper", 7)
+    stack = ref._stack(instances, jnp.float64)
+    config = jaxsafe.SafetyConfig(
+        semi_axes=jnp.asarray(ref.SEMI_AXES), d_safe=jnp.asarray(0.01), gamma=jnp.asarray(0.9)
+    )
+    predictor = jaxsafe.SingleIntegrator(**PREDICTOR_ARGS)
+    args = (stack["actions"], stack["p0"], stack["centers"], stack["radii"])
+    budgets = np.asarray([1, 3, 6])[np.arange(600) % 3]
+
+    def one(a, p, c, r, budget, feas_tol=None):
+        return jaxsafe.correct(
+            a,
+            p,
+            jaxsafe.Spheres(c, r),
+            config,
+            predictor,
+            method="interior",
+            max_iters=budget,
+            polish=False,
+            feas_tol=feas_tol,
+        )
+
+    def check(feas_tol):
+        f = functools.partial(one, feas_tol=feas_tol)
+        traced = jax.jit(jax.vmap(f))(*args, jnp.asarray(budgets, jnp.int32))
+        for b in (1, 3, 6):
+            static = jax.jit(jax.vmap(lambda a, p, c, r, b=b: f(a, p, c, r, b)))(*args)
+            lanes = budgets == b
+            for field in ("status", "iterations"):
+                np.testing.assert_array_equal(
+                    np.asarray(getattr(traced, field))[lanes],
+                    np.asarray(getattr(static, field))[lanes],
+                    err_msg=f"{field}, budget {b}",
+                )
+            np.testing.assert_allclose(
+                np.asarray(traced.delta)[lanes], np.asarray(static.delta)[lanes], atol=1e-9
+            )
+        assert np.all(np.asarray(traced.iterations) <= budgets)
+        for b in (1, 3, 6):  # every budget stopped some lanes (the bound bites)
+            assert np.any(np.asarray(traced.status)[budgets == b] != Status.SUCCESS), b
+
+    assert _interior._compaction_sizes(_interior._lane_count(600))
+    check(None)
+    # The accelerators' layout (a fresh program: another static feasibility tolerance).
+    monkeypatch.setattr(_interior, "_compaction_sizes", lambda num: ())
+    monkeypatch.setattr(_interior, "_tiling", lambda num: (1, num))
+    check(1e-7 * (1 + 1e-9))
+
+
 @pytest.mark.parametrize(
     ("method", "budget", "match"),
-    [("sqp", jnp.asarray(2.0), "int scalar array"), ("interior", jnp.asarray(2), "static budget")],
+    [
+        ("sqp", jnp.asarray(2.0), "int scalar array"),
+        ("interior", jnp.asarray([2, 3]), "int scalar array"),
+        ("interior", jnp.asarray(0), "positive"),
+    ],
 )
 def test_a_traced_budget_is_checked(method, budget, match):
     args = (jnp.zeros((10, 7)), jnp.zeros(3), jaxsafe.Spheres([[0.05, 0.0, 0.0]], [0.02]))

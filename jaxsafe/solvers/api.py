@@ -492,8 +492,8 @@ def correct(
       max_iters: the method's iteration budget, overriding its options' default: an int
         (static), or an int scalar array (traced, at most the options' `max_iters`), so
         that solves which differ only in their budget share one program (the sampler's
-        guidance and last corrections with the sequential linearisation). The interior
-        point takes a static budget only.
+        guidance and last corrections with the interior point or the sequential
+        linearisation).
       init: a previous `Correction` (delta and multipliers) to warm-start from, e.g. the
         previous Euler step's. Same H, K and mode.
       action_bound: () or (3,) > 0: |a[:, :3] + delta| <= action_bound, action units.
@@ -515,7 +515,7 @@ def correct(
     options = resolve_method(method, predictor)
     budget = None
     if isinstance(max_iters, (jax.Array, np.ndarray)):
-        budget = _traced_budget(max_iters, options)
+        budget = _traced_budget(max_iters)
     elif max_iters is not None:
         problem.check_positive_int("max_iters", max_iters)
         options = dataclasses.replace(options, max_iters=int(max_iters))
@@ -550,17 +550,12 @@ def correct(
     )
 
 
-def _traced_budget(max_iters, options) -> jax.Array:
-    """`correct`'s array `max_iters`, checked: an int scalar for a method that takes one."""
+def _traced_budget(max_iters) -> jax.Array:
+    """`correct`'s array `max_iters`, checked: a positive int scalar."""
     if jnp.shape(max_iters) != () or not jnp.issubdtype(max_iters.dtype, jnp.integer):
         raise ValueError(
             "max_iters must be a positive int or an int scalar array; got "
             f"{max_iters.dtype} {jnp.shape(max_iters)}"
-        )
-    if options.banded:
-        raise ValueError(
-            "method='interior' takes a static budget (a Python int max_iters): its batched "
-            "kernel sizes its lanes' loops at compile time"
         )
     if _checks.is_concrete(max_iters):
         problem.check_positive_int("max_iters", int(max_iters))

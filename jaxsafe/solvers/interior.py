@@ -584,13 +584,15 @@ def _solve_lanes(
     lam0,
     tol,
     feas_tol,
+    budget=None,
 ):
     """The solve on kernel-layout arrays (module docstring), lanes trailing.
 
     Returns delta (3, H, *L), the CBF multipliers (Hc, K, *L) for g in metres (zero off the
     active set), the iteration (*L) at which the test first passed, and at the answer the
     violation (metres; action units for the bounds) and the KKT residual (*L). All-zero
-    multipliers lam0 ask for the cold start (`_cold_multipliers`).
+    multipliers lam0 ask for the cold start (`_cold_multipliers`). `budget` (*L) int, if
+    given: each lane's iteration bound, at most opts.max_iters (`problem.iterate`).
     """
     lanes = wp.shape
     dtype = pbar.dtype
@@ -717,19 +719,23 @@ def _solve_lanes(
         jnp.zeros(lanes, jnp.int32),
     )
 
-    def staged(chain, state, sizes):
+    def staged(chain, state, limit, sizes):
         """Iterates until at most sizes[0] lanes run, then continues on those alone."""
         step = make_step(chain)[0]
         if not sizes:
-            return problem.iterate(step, state, opts)
-        state = problem.iterate(step, state, opts, max_live=sizes[0])
-        running = ~state.done & (state.k < opts.max_iters)
+            return problem.iterate(step, state, opts, budget=limit)
+        state = problem.iterate(step, state, opts, max_live=sizes[0], budget=limit)
+        bound = opts.max_iters if limit is None else jnp.minimum(limit, opts.max_iters)
+        running = ~state.done & (state.k < bound)
         idx = jnp.argsort(~running, stable=True)[: sizes[0]]
-        part = staged(_take_lanes(chain, idx), _take_lanes(state, idx), sizes[1:])
+        part_limit = None if limit is None else jnp.take(limit, idx, axis=-1)
+        part = staged(_take_lanes(chain, idx), _take_lanes(state, idx), part_limit, sizes[1:])
         return _put_lanes(state, idx, part)
 
     num = lanes[0] if len(lanes) == 1 else 0
-    state = staged(ch, state, () if st.unrolled else _compaction_sizes(num))
+    if budget is not None:
+        budget = jnp.broadcast_to(budget, lanes)
+    state = staged(ch, state, budget, () if st.unrolled else _compaction_sizes(num))
     lam_c = _active(state.lam[0], state.s[0])
     g, a, _ = _derivatives(ch, st, state.y, lanes, curvature=False)
     viol, res = make_step(ch)[1](state.y, lam_c, g, a)
@@ -770,12 +776,13 @@ def _lanes_last(fn):
     return batched_fn
 
 
-def solve(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg):
+def solve(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg, budget=None):
     """The interior-point method behind `jaxsafe.correct(method="interior")`.
 
     Returns delta (H, 3), the CBF multipliers (m,) for g in metres (zero off the active
     set), the iteration at which the test first passed, and the violation and KKT residual
-    at the answer. All-zero `lam0` asks for the cold start.
+    at the answer. All-zero `lam0` asks for the cold start. `budget`: a traced int
+    iteration bound, at most `opts.max_iters` (one program for every budget).
     """
     del reg
     dtype = delta0.dtype
@@ -804,6 +811,8 @@ def solve(prob, predictor, opts, delta0, lam0, tol, feas_tol, reg):
         jnp.asarray(tol, dtype),
         jnp.asarray(feas_tol, dtype),
     )
+    if budget is not None:
+        arrays = arrays + (jnp.asarray(budget, jnp.int32),)
     run = functools.partial(_kernel, st, opts)
     if opts.diff != "unrolled":
         run = _lanes_last(run)
