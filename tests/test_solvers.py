@@ -334,6 +334,32 @@ def test_eager_calls_compile_once():
     assert len(traces) == first
 
 
+def _interior_lanes(n, seed):
+    """n random paper instances padded to K = 4 (float64), as vmap arguments (actions, p0,
+    centers, radii), and `one(a, p, c, r, feas_tol=None, **options)`: `correct` by the
+    interior point alone on one of them (the fallbacks are tested on their own)."""
+    stack = ref._stack(ref.make_instances(n, "paper", seed), jnp.float64)
+    config = jaxsafe.SafetyConfig(
+        semi_axes=jnp.asarray(ref.SEMI_AXES), d_safe=jnp.asarray(0.01), gamma=jnp.asarray(0.9)
+    )
+    predictor = jaxsafe.SingleIntegrator(**PREDICTOR_ARGS)
+
+    def one(a, p, c, r, feas_tol=None, **options):
+        return jaxsafe.correct(
+            a,
+            p,
+            jaxsafe.Spheres(c, r),
+            config,
+            predictor,
+            method="interior",
+            polish=False,
+            feas_tol=feas_tol,
+            **options,
+        )
+
+    return (stack["actions"], stack["p0"], stack["centers"], stack["radii"]), one
+
+
 def test_interior_batch_equals_single_calls(x64, monkeypatch):
     # Under vmap the interior point solves the whole batch in one kernel call, lanes
     # trailing, on the CPU padded to an odd multiple of 16 lanes with copies of the first
@@ -350,27 +376,7 @@ def test_interior_batch_equals_single_calls(x64, monkeypatch):
     # what mixing up lanes would give (deltas of O(0.1-1)).
     from jaxsafe.solvers import interior as _interior
 
-    instances = ref.make_instances(600, "paper", 11)
-    stack = ref._stack(instances, jnp.float64)  # every instance padded to K = 4
-    config = jaxsafe.SafetyConfig(
-        semi_axes=jnp.asarray(ref.SEMI_AXES), d_safe=jnp.asarray(0.01), gamma=jnp.asarray(0.9)
-    )
-    predictor = jaxsafe.SingleIntegrator(**PREDICTOR_ARGS)
-
-    def one(a, p, c, r, feas_tol=None):
-        # The interior point's own lanes: the fallbacks are tested on their own.
-        return jaxsafe.correct(
-            a,
-            p,
-            jaxsafe.Spheres(c, r),
-            config,
-            predictor,
-            method="interior",
-            polish=False,
-            feas_tol=feas_tol,
-        )
-
-    args = (stack["actions"], stack["p0"], stack["centers"], stack["radii"])
+    args, one = _interior_lanes(600, 11)
     # What this test relies on, not the tuning values: one padded tile, then several.
     tiles, lanes = _interior._tiling(600)
     assert tiles == 1 and lanes > 600
@@ -1026,27 +1032,11 @@ def test_the_interior_points_traced_budget_is_the_static_one(x64, monkeypatch):
     # more.
     from jaxsafe.solvers import interior as _interior
 
-    instances = ref.make_instances(600, "paper", 7)
-    stack = ref._stack(instances, jnp.float64)
-    config = jaxsafe.SafetyConfig(
-        semi_axes=jnp.asarray(ref.SEMI_AXES), d_safe=jnp.asarray(0.01), gamma=jnp.asarray(0.9)
-    )
-    predictor = jaxsafe.SingleIntegrator(**PREDICTOR_ARGS)
-    args = (stack["actions"], stack["p0"], stack["centers"], stack["radii"])
+    args, solve = _interior_lanes(600, 7)
     budgets = np.asarray([1, 3, 6])[np.arange(600) % 3]
 
     def one(a, p, c, r, budget, feas_tol=None):
-        return jaxsafe.correct(
-            a,
-            p,
-            jaxsafe.Spheres(c, r),
-            config,
-            predictor,
-            method="interior",
-            max_iters=budget,
-            polish=False,
-            feas_tol=feas_tol,
-        )
+        return solve(a, p, c, r, feas_tol=feas_tol, max_iters=budget)
 
     def check(feas_tol):
         f = functools.partial(one, feas_tol=feas_tol)

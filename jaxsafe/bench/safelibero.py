@@ -982,7 +982,7 @@ def add_arguments(parser: Any) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def _positive_int(text: str) -> int:
+def _positive_int(text: str, expected: str = "a positive int") -> int:
     try:
         n = int(text)
     except ValueError:
@@ -990,22 +990,14 @@ def _positive_int(text: str) -> int:
     if n < 1:
         import argparse
 
-        raise argparse.ArgumentTypeError(f"a positive int; got {text!r}")
+        raise argparse.ArgumentTypeError(f"{expected}; got {text!r}")
     return n
 
 
 def _guide_iters(text: str) -> int | None | str:
     if text in ("auto", "none"):
         return None if text == "none" else text
-    try:
-        n = int(text)
-    except ValueError:
-        n = 0
-    if n < 1:
-        import argparse
-
-        raise argparse.ArgumentTypeError(f"auto, none or a positive int; got {text!r}")
-    return n
+    return _positive_int(text, "auto, none or a positive int")
 
 
 def _select_scenarios(spec: str) -> list[str]:
