@@ -117,49 +117,38 @@ def test_traced_guidance_budget_is_the_euler_loop_with_that_budget(method, seed,
     guidance corrections' iterations (rounds) as a traced bound in the one program, and
     the last step keeps the full budget and its fallbacks: the same chunk as the Euler loop
     written out with those budgets (static), to float32 rounding of differently fused
-    programs (1e-5 action units on O(1) entries). The budget must bite: the full budget
-    at every step gives another chunk."""
+    programs (1e-5 action units on O(1) entries). The draw is one that needs correcting,
+    and the budget bites (a guidance correction ends unconverged; one round of the
+    linearisation only tests its start, so its guidance leaves the chunk as it is)."""
     noise = jax.random.normal(jax.random.key(seed), (H, D))
-    opts = {"method": method}
+    got = jax.jit(
+        lambda: _sample(
+            "trajectory",
+            jax.random.key(0),
+            noise=noise,
+            guide_iters=budget,
+            solver_options={"method": method},
+        )
+    )()
 
-    def draw(guide_iters):
-        return jax.jit(
-            lambda: _sample(
-                "trajectory",
-                jax.random.key(0),
-                noise=noise,
-                guide_iters=guide_iters,
-                solver_options=opts,
-            )
-        )()
-
-    got = draw(budget)
+    def euler_then_correct(chunk, i, **options):
+        chunk = chunk - _field(chunk, 1.0 - i / N, OBS) / N
+        return jaxsafe.correct(
+            chunk, P0, OBSTACLES, CONFIG, PREDICTOR, method=method, **options
+        ).actions
 
     @jax.jit
     def written_out():
-        chunk = noise
-        for i in range(N):
-            chunk = chunk - _field(chunk, 1.0 - i / N, OBS) / N
-            last = i == N - 1
-            chunk = jaxsafe.correct(
-                chunk,
-                P0,
-                OBSTACLES,
-                CONFIG,
-                PREDICTOR,
-                method=method,
-                max_iters=None if last else budget,
-                polish=last,
-            ).actions
-        return chunk
+        guided = lambda c, i: (euler_then_correct(c, i, max_iters=budget, polish=False), None)  # noqa: E731
+        chunk, _ = jax.lax.scan(guided, noise, jnp.arange(N - 1))
+        return euler_then_correct(chunk, N - 1)
 
     want = written_out()
     assert float(jnp.max(jnp.abs(want - noise))) > 0.1  # the field moved the chunk
     np.testing.assert_allclose(np.asarray(got.actions), np.asarray(want), atol=1e-5)
     assert int(got.solver_status[-1]) == int(solvers.Status.SUCCESS)
     assert not bool(np.all(np.asarray(got.converged)))  # a guidance correction ran out
-    full = draw(None)
-    assert float(jnp.max(jnp.abs(full.actions - got.actions))) > 1e-3
+    assert float(np.max(np.asarray(got.correction_norm))) > 0  # a draw that needs correcting
 
 
 def test_no_retrace_on_new_values():

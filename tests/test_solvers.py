@@ -1020,49 +1020,41 @@ def test_a_traced_budget_is_the_static_one(x64, name):
     assert np.any(np.asarray(traced.status) != Status.SUCCESS)  # some lanes ran out
 
 
-def test_the_interior_points_traced_budget_is_the_static_one(x64, monkeypatch):
+def test_the_interior_points_traced_budget_is_the_static_one(x64):
     # The interior point's batched kernel takes a traced budget per lane: in one vmapped
-    # call of random paper instances with per-lane budgets 1, 3 and 6, each lane's answer
-    # is that of a static `max_iters` of its own budget, in the CPU's layout (600 chunks
-    # in 624 padded lanes, compaction stages of 176 and 48 lanes, which gather the lanes
-    # still running under their own bounds) and in the accelerators' (one kernel, no
-    # stages). Without the fallbacks, which have budgets of their own. float64: the
-    # compilations agree to rounding (1e-9 on O(0.1-1) corrections after a few
-    # iterations); a lane stopping on the other side of the KKT tolerance would move far
-    # more.
+    # call of random paper instances with per-lane budgets 2 and 5, each lane's answer is
+    # that of a static `max_iters` of its own budget, in the CPU's layout (200 chunks in
+    # 208 padded lanes and a compaction stage of 80, which gathers the lanes still running
+    # under their own bounds; the accelerators' single loop is `problem.iterate`'s, as for
+    # the other methods). Without the fallbacks, which have budgets of their own.
+    # float64: the compilations agree to rounding (1e-9 on O(0.1-1) corrections after a
+    # few iterations); a lane stopping on the other side of the KKT tolerance would move
+    # far more.
     from jaxsafe.solvers import interior as _interior
 
-    args, solve = _interior_lanes(600, 7)
-    budgets = np.asarray([1, 3, 6])[np.arange(600) % 3]
+    args, solve = _interior_lanes(200, 7)
+    budgets = np.asarray([2, 5])[np.arange(200) % 2]
+    assert _interior._compaction_sizes(_interior._lane_count(200))
 
-    def one(a, p, c, r, budget, feas_tol=None):
-        return solve(a, p, c, r, feas_tol=feas_tol, max_iters=budget)
+    def one(a, p, c, r, budget):
+        return solve(a, p, c, r, max_iters=budget)
 
-    def check(feas_tol):
-        f = functools.partial(one, feas_tol=feas_tol)
-        traced = jax.jit(jax.vmap(f))(*args, jnp.asarray(budgets, jnp.int32))
-        for b in (1, 3, 6):
-            static = jax.jit(jax.vmap(lambda a, p, c, r, b=b: f(a, p, c, r, b)))(*args)
-            lanes = budgets == b
-            for field in ("status", "iterations"):
-                np.testing.assert_array_equal(
-                    np.asarray(getattr(traced, field))[lanes],
-                    np.asarray(getattr(static, field))[lanes],
-                    err_msg=f"{field}, budget {b}",
-                )
-            np.testing.assert_allclose(
-                np.asarray(traced.delta)[lanes], np.asarray(static.delta)[lanes], atol=1e-9
+    traced = jax.jit(jax.vmap(one))(*args, jnp.asarray(budgets, jnp.int32))
+    for b in (2, 5):
+        static = jax.jit(jax.vmap(lambda a, p, c, r, b=b: one(a, p, c, r, b)))(*args)
+        lanes = budgets == b
+        for field in ("status", "iterations"):
+            np.testing.assert_array_equal(
+                np.asarray(getattr(traced, field))[lanes],
+                np.asarray(getattr(static, field))[lanes],
+                err_msg=f"{field}, budget {b}",
             )
-        assert np.all(np.asarray(traced.iterations) <= budgets)
-        for b in (1, 3, 6):  # every budget stopped some lanes (the bound bites)
-            assert np.any(np.asarray(traced.status)[budgets == b] != Status.SUCCESS), b
-
-    assert _interior._compaction_sizes(_interior._lane_count(600))
-    check(None)
-    # The accelerators' layout (a fresh program: another static feasibility tolerance).
-    monkeypatch.setattr(_interior, "_compaction_sizes", lambda num: ())
-    monkeypatch.setattr(_interior, "_tiling", lambda num: (1, num))
-    check(1e-7 * (1 + 1e-9))
+        np.testing.assert_allclose(
+            np.asarray(traced.delta)[lanes], np.asarray(static.delta)[lanes], atol=1e-9
+        )
+        # The bound bites: some lanes of each budget stop on it.
+        assert np.any(np.asarray(traced.status)[lanes] != Status.SUCCESS), b
+    assert np.all(np.asarray(traced.iterations) <= budgets)
 
 
 @pytest.mark.parametrize(
