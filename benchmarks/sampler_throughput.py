@@ -151,8 +151,10 @@ def main(argv=None) -> None:
     for field_name, method, batch in tqdm(combos, desc="configurations"):
         field = fields[field_name]
 
-        def one(key, field=field, method=method):
-            budget = {"guide_iters": None if method == "trajectory_full" else guide}
+        guide_of = None if method == "trajectory_full" else guide
+
+        def one(key, field=field, method=method, guide_of=guide_of):
+            budget = {"guide_iters": guide_of}
             if args.solver is not None:
                 budget["solver_options"] = {"method": args.solver}
             return sample_in_setting(field, key, method.removesuffix("_full"), **budget)
@@ -179,7 +181,7 @@ def main(argv=None) -> None:
                 "repeats": repeats,
                 "draws_timed": draws * batch,
                 "corrected_share": corrected,
-                "guide_iters": None if method == "trajectory_full" else guide,
+                "guide_iters": guide_of,
             }
         )
 

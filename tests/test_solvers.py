@@ -1005,19 +1005,29 @@ def test_a_traced_budget_is_the_static_one(x64, name):
             a, p, spheres, config, pred, method=name, max_iters=budget, polish=False
         )
 
+    traced = _traced_against_static_budgets(one, args, budgets)
+    assert np.any(np.asarray(traced.status) != Status.SUCCESS)  # some lanes ran out
+
+
+def _traced_against_static_budgets(one, args, budgets):
+    """`one(*lane, budget)` vmapped with the per-lane int array `budgets` against one static
+    budget per distinct value: equal statuses and iterations, delta to 1e-9 (float64),
+    no lane past its budget. Returns the traced call's `Correction`."""
     traced = jax.jit(jax.vmap(one))(*args, jnp.asarray(budgets, jnp.int32))
-    for b in (1, 3):
+    for b in np.unique(budgets).tolist():
         static = jax.jit(jax.vmap(lambda a, p, c, r, b=b: one(a, p, c, r, b)))(*args)
         lanes = budgets == b
         for field in ("status", "iterations"):
             np.testing.assert_array_equal(
-                np.asarray(getattr(traced, field))[lanes], np.asarray(getattr(static, field))[lanes]
+                np.asarray(getattr(traced, field))[lanes],
+                np.asarray(getattr(static, field))[lanes],
+                err_msg=f"{field}, budget {b}",
             )
         np.testing.assert_allclose(
             np.asarray(traced.delta)[lanes], np.asarray(static.delta)[lanes], atol=1e-9
         )
     assert np.all(np.asarray(traced.iterations) <= budgets)
-    assert np.any(np.asarray(traced.status) != Status.SUCCESS)  # some lanes ran out
+    return traced
 
 
 def test_the_interior_points_traced_budget_is_the_static_one(x64):
@@ -1039,22 +1049,9 @@ def test_the_interior_points_traced_budget_is_the_static_one(x64):
     def one(a, p, c, r, budget):
         return solve(a, p, c, r, max_iters=budget)
 
-    traced = jax.jit(jax.vmap(one))(*args, jnp.asarray(budgets, jnp.int32))
-    for b in (2, 5):
-        static = jax.jit(jax.vmap(lambda a, p, c, r, b=b: one(a, p, c, r, b)))(*args)
-        lanes = budgets == b
-        for field in ("status", "iterations"):
-            np.testing.assert_array_equal(
-                np.asarray(getattr(traced, field))[lanes],
-                np.asarray(getattr(static, field))[lanes],
-                err_msg=f"{field}, budget {b}",
-            )
-        np.testing.assert_allclose(
-            np.asarray(traced.delta)[lanes], np.asarray(static.delta)[lanes], atol=1e-9
-        )
-        # The bound bites: some lanes of each budget stop on it.
-        assert np.any(np.asarray(traced.status)[lanes] != Status.SUCCESS), b
-    assert np.all(np.asarray(traced.iterations) <= budgets)
+    traced = _traced_against_static_budgets(one, args, budgets)
+    for b in (2, 5):  # the bound bites: some lanes of each budget stop on it
+        assert np.any(np.asarray(traced.status)[budgets == b] != Status.SUCCESS), b
 
 
 @pytest.mark.parametrize(

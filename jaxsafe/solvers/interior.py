@@ -720,22 +720,25 @@ def _solve_lanes(
     )
 
     def staged(chain, state, limit, sizes):
-        """Iterates until at most sizes[0] lanes run, then continues on those alone."""
+        """Iterates until at most sizes[0] lanes run, then continues on those alone; each
+        lane stops at its own `limit` (*L)."""
         step = make_step(chain)[0]
         if not sizes:
             return problem.iterate(step, state, opts, budget=limit)
         state = problem.iterate(step, state, opts, max_live=sizes[0], budget=limit)
-        bound = opts.max_iters if limit is None else jnp.minimum(limit, opts.max_iters)
-        running = ~state.done & (state.k < bound)
+        running = ~state.done & (state.k < limit)
         idx = jnp.argsort(~running, stable=True)[: sizes[0]]
-        part_limit = None if limit is None else jnp.take(limit, idx, axis=-1)
-        part = staged(_take_lanes(chain, idx), _take_lanes(state, idx), part_limit, sizes[1:])
+        part = staged(
+            _take_lanes(chain, idx), _take_lanes(state, idx), _take_lanes(limit, idx), sizes[1:]
+        )
         return _put_lanes(state, idx, part)
 
     num = lanes[0] if len(lanes) == 1 else 0
+    # Every lane's bound: the traced budget where given, clipped to the static one.
+    limit = jnp.full(lanes, opts.max_iters, jnp.int32)
     if budget is not None:
-        budget = jnp.broadcast_to(budget, lanes)
-    state = staged(ch, state, budget, () if st.unrolled else _compaction_sizes(num))
+        limit = jnp.minimum(jnp.broadcast_to(budget, lanes), limit)
+    state = staged(ch, state, limit, () if st.unrolled else _compaction_sizes(num))
     lam_c = _active(state.lam[0], state.s[0])
     g, a, _ = _derivatives(ch, st, state.y, lanes, curvature=False)
     viol, res = make_step(ch)[1](state.y, lam_c, g, a)
