@@ -45,9 +45,9 @@ METHODS = ("none", "single_step", "posthoc_trajectory", "trajectory")
 # Solver iterations of the guidance corrections (every scheduled step but the last), by
 # algorithm: the next Euler step absorbs an inexact correction, and the last one, at full
 # budget with its fallbacks, is what makes the chunk safe. The interior point's is its full
-# budget (None): its first iterates from a cold start overshoot (4-170x the converged
-# correction's norm after 1-3 iterations), so a short budget guides the next step badly.
-# docs/sampler.md has the measurements.
+# budget (None): its first iterates from a cold start overshoot the converged correction
+# by far, so a short budget guides the next step badly. docs/sampler.md has the
+# measurements.
 GUIDE_ITERS_BY_METHOD = {"sqp": 3, "auglag": 3, "interior": None, "linearized": None}
 # The methods whose short guidance budget is a traced bound in the last step's program.
 _TRACED_BUDGET = ("interior", "linearized")
