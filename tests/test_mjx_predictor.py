@@ -322,6 +322,9 @@ def _to64(tree):
 
 
 def test_gradients_through_rollout_match_finite_differences(env, state0, x64):
+    # Reverse mode through the predictor's MJX rollout; forward mode through MJX steps is
+    # checked against differences by tests/test_sensitivity.py (jacfwd through the executed
+    # rollout), which the linearisation's forward-mode Jacobians share.
     pred = MJXPredictor.from_env(env, links=True)
     pred = MJXPredictor(
         _to64(pred.model_arrays), pred.index, pred.controller, pred.arm_geoms, links=True
@@ -338,7 +341,6 @@ def test_gradients_through_rollout_match_finite_differences(env, state0, x64):
 
     actions = _chunk(5, h=3).astype(jnp.float64) * 0.8
     value_and_grad = jax.jit(jax.value_and_grad(loss))
-    jvp = jax.jit(lambda a, v: jax.jvp(loss, (a,), (v,))[1])
 
     def f(a):
         return value_and_grad(a)[0]
@@ -355,7 +357,6 @@ def test_gradients_through_rollout_match_finite_differences(env, state0, x64):
         # leaves room for the float32 constants of the shared model template.
         scale = max(1.0, abs(float(fd)))
         assert float(jnp.vdot(g, v)) == pytest.approx(float(fd), abs=1e-6 * scale)
-        assert float(jvp(actions, v)) == pytest.approx(float(fd), abs=1e-6 * scale)
 
 
 # ----------------------------------------------------------------------------- flags

@@ -146,7 +146,10 @@ def test_traced_guidance_budget_is_the_euler_loop_with_that_budget(method, seed,
     want = written_out()
     assert float(jnp.max(jnp.abs(want - noise))) > 0.1  # the field moved the chunk
     np.testing.assert_allclose(np.asarray(got.actions), np.asarray(want), atol=1e-5)
+    # The last correction keeps the full budget: the executed chunk is safe however short
+    # the guidance budget (the KKT test's feasibility tolerance, 1e-4 in float32).
     assert int(got.solver_status[-1]) == int(solvers.Status.SUCCESS)
+    assert float(got.max_violation) <= 1e-4
     assert not bool(np.all(np.asarray(got.converged)))  # a guidance correction ran out
     assert float(np.max(np.asarray(got.correction_norm))) > 0  # a draw that needs correcting
 
@@ -320,29 +323,6 @@ def test_correct_from_schedule():
     late = jax.jit(lambda k: _sample("trajectory", k, correct_from=7))(jax.random.key(8))
     assert np.all(np.asarray(late.correction_norm[:7]) == 0)
     assert float(late.max_violation) <= 1e-4
-
-
-def test_guide_iters_budgets_only_the_guidance_steps():
-    """The guidance corrections get `guide_iters` iterations, the last one the full budget:
-    the chunk is safe either way, and a guidance budget equal to the full one is the full
-    budget (the same solver on the same numbers; XLA may fuse the two branches
-    differently, so to float32 rounding: 1e-5 action units on O(1) entries)."""
-    full = jax.jit(lambda k: _sample("trajectory", k, guide_iters=None))(jax.random.key(3))
-    # The sampler's default solver for this predictor, at its default budget.
-    method = solvers.resolve_method("auto", PREDICTOR).resolved(has_bound=False)
-    budget = method.max_iters
-    same = jax.jit(
-        lambda k: _sample(
-            "trajectory",
-            k,
-            guide_iters=budget,
-            solver_options={"method": method, "max_iters": budget},
-        )
-    )(jax.random.key(3))
-    np.testing.assert_allclose(np.asarray(same.actions), np.asarray(full.actions), atol=1e-5)
-    one = jax.jit(lambda k: _sample("trajectory", k, guide_iters=1))(jax.random.key(3))
-    assert float(one.max_violation) <= 1e-4
-    assert float(full.max_violation) <= 1e-4
 
 
 def test_field_horizon_mismatch():
