@@ -33,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _common import RESULTS, reached, stage, write_results  # noqa: E402
 
-PARTS = ("correct", "correct_nopolish", "sample", "sample_nopolish")
+PARTS = ("correct", "correct_nopolish", "correct_fused", "sample", "sample_nopolish")
 # Batch 1 of the sampler cycles over this many draws (keys), one per call.
 SINGLE_DRAWS = 16
 
@@ -52,7 +52,10 @@ def _one(part: str, batch: int) -> dict:
 
     import jaxsafe
 
-    polish = not part.endswith("_nopolish")
+    # correct_fused: the interior point's fused Pallas kernel (jaxsafe.solvers.interior_fused)
+    # alone, without fallbacks; on a CPU through Pallas's interpreter.
+    polish = not part.endswith(("_nopolish", "_fused"))
+    method = jaxsafe.solvers.Interior(kernel="pallas") if part.endswith("_fused") else "auto"
     if part.startswith("correct"):
         import solver_vs_slsqp as bench
 
@@ -68,7 +71,13 @@ def _one(part: str, batch: int) -> dict:
 
         def one(actions, p0, centers, radii):
             c = jaxsafe.correct(
-                actions, p0, jaxsafe.Spheres(centers, radii), config, predictor, polish=polish
+                actions,
+                p0,
+                jaxsafe.Spheres(centers, radii),
+                config,
+                predictor,
+                method=method,
+                polish=polish,
             )
             return c.actions, c.status
 

@@ -136,6 +136,13 @@ def main(argv=None) -> None:
         help="guidance budget of the 'trajectory' rows: auto (the solver's default), none "
         "(the full budget) or N iterations",
     )
+    parser.add_argument(
+        "--interior-kernel",
+        choices=["auto", "xla", "pallas"],
+        default="auto",
+        help="jaxsafe.solvers.Interior(kernel=...) of the corrections (default: auto, the "
+        "fused Pallas kernel on GPUs); implies the interior point",
+    )
     parser.add_argument("--tag", default=None, help="results name suffix (default: backend)")
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args(argv)
@@ -155,7 +162,10 @@ def main(argv=None) -> None:
 
         def one(key, field=field, method=method, guide_of=guide_of):
             budget = {"guide_iters": guide_of}
-            if args.solver is not None:
+            if args.interior_kernel != "auto":
+                kernel = jaxsafe.solvers.Interior(kernel=args.interior_kernel)
+                budget["solver_options"] = {"method": kernel}
+            elif args.solver is not None:
                 budget["solver_options"] = {"method": args.solver}
             return sample_in_setting(field, key, method.removesuffix("_full"), **budget)
 
@@ -228,7 +238,8 @@ def _report(rows, args) -> str:
     table = (
         f"Chunks per second, per-chunk latency, (in brackets) time relative to unguided and "
         f"the share of draws whose chunk was corrected at some Euler step, on {backend}, "
-        f"corrections by the {args.solver or 'default'} solver (guidance budget of the "
+        f"corrections by the {args.solver or 'default'} solver, interior-point kernel "
+        f"{args.interior_kernel} (guidance budget of the "
         f"trajectory rows: {args.guide_iters}); batch 1 over "
         f"{SINGLE_DRAWS} draws in turn:\n\n" + "\n".join(lines)
     )
@@ -241,6 +252,7 @@ def _report(rows, args) -> str:
                 "num_steps": N,
                 "K": 2,
                 "solver": args.solver or "default",
+                "interior_kernel": args.interior_kernel,
                 "guide_iters": args.guide_iters,
             },
             "rows": rows,

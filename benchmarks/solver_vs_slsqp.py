@@ -176,6 +176,10 @@ VARIANTS = {
     "sqp-euclid": ("sqp", {"curvature": False}),
     "auglag": ("auglag", {}),
     "interior": ("interior", {}),
+    # The interior point's two kernels (`Interior.kernel`): XLA's while loop (the CPU's) and
+    # the fused Pallas one (the GPU's; jaxsafe.solvers.interior_fused).
+    "interior-xla": ("interior", {"kernel": "xla"}),
+    "interior-pallas": ("interior", {"kernel": "pallas"}),
     # The interior point at a smaller budget: what the default's 30 iterations buy.
     "interior-budget20": ("interior", {"max_iters": 20}),
 }

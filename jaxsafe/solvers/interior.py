@@ -93,6 +93,14 @@ class Interior:
         one at a time, at many times the cost (docs/solvers.md).
       curvature: keep the Lagrangian curvature in the Newton matrix where it stays
         positive definite (True), or take Gauss-Newton steps throughout (False).
+      kernel: where the iterations run. "xla" (and "auto", the default): the lane-layout
+        kernel of this module, a `while_loop` of XLA operations; "pallas": the same
+        iterations fused into one Triton kernel per solve (`jaxsafe.solvers.interior_fused`;
+        the approximate distance only), 2x faster at batch 1 on an H100 and 1.2x at batch
+        8192 in the guided sampler; on a CPU it runs through Pallas's interpreter, which
+        is slow and meant for tests. "auto" picks "xla" until the fused kernel's answers
+        have been checked against the XLA kernel's on a GPU (docs/solvers.md). Unrolled
+        differentiation always runs the XLA kernel.
     """
 
     name: ClassVar[str] = "interior"
@@ -102,6 +110,7 @@ class Interior:
     model_fallbacks: ClassVar[bool] = False
     max_iters: int = 30
     curvature: bool = True
+    kernel: str = "auto"
 
     def resolved(self, has_bound: bool) -> Interior:
         """These options, complete (no default depends on the problem)."""
@@ -110,6 +119,28 @@ class Interior:
 
     def validate(self) -> None:
         problem.check_positive_int("Interior.max_iters", self.max_iters)
+        if self.kernel not in _KERNELS:
+            raise ValueError(f"Interior.kernel must be one of {_KERNELS}; got {self.kernel!r}")
+
+
+_KERNELS = ("auto", "xla", "pallas")
+
+
+def _mu_min(dtype):
+    """The floor of the centring target mu (a Python float; `_solve_lanes` says why)."""
+    return 1e-10 if dtype == jnp.float64 else 1e-7
+
+
+def _fused(st, kernel):
+    """Whether the iterations run in the fused Pallas kernel (`Interior.kernel`)."""
+    if kernel != "pallas" or st.unrolled:
+        return False
+    if st.distance == "exact":
+        raise ValueError(
+            "Interior(kernel='pallas') supports the approximate distance only; use "
+            "kernel='xla' (or 'auto') with SafetyConfig(distance='exact')"
+        )
+    return True
 
 
 class _State(NamedTuple):
@@ -607,7 +638,7 @@ def _solve_lanes(
     # the Newton matrix's conditioning). float32, paper setting: 1e-6 left 3 % of the
     # instances stalled above the KKT tolerance (2.5e-4), 1e-8 1.8 %, 1e-7 0.6 % (at the
     # 30-iteration budget; lam / s then reaches 1e7-1e8, near float32's resolution).
-    mu_min = jnp.asarray(1e-10 if dtype == jnp.float64 else 1e-7, dtype)
+    mu_min = jnp.asarray(_mu_min(dtype), dtype)
 
     def make_step(ch):
         """The iteration and the final measures on the chain `ch` (all lanes, or a
@@ -738,11 +769,28 @@ def _solve_lanes(
     limit = jnp.full(lanes, opts.max_iters, jnp.int32)
     if budget is not None:
         limit = jnp.minimum(jnp.broadcast_to(budget, lanes), limit)
-    state = staged(ch, state, limit, () if st.unrolled else _compaction_sizes(num))
-    lam_c = _active(state.lam[0], state.s[0])
-    g, a, _ = _derivatives(ch, st, state.y, lanes, curvature=False)
-    viol, res = make_step(ch)[1](state.y, lam_c, g, a)
-    return _diff(state.y), lam_c / cbar, state.iterations, viol, res
+    if _fused(st, opts.method.kernel):
+        # Imported here: the fused kernel builds on this module's constants and step.
+        from jaxsafe.solvers import interior_fused
+
+        y, s_cbf, lam_cbf, iterations = interior_fused.iterate(
+            st,
+            opts.max_iters,
+            ch,
+            state.y,
+            state.s,
+            state.lam,
+            limit,
+            _mu_min(dtype),
+            interpret=jax.default_backend() != "gpu",
+        )
+    else:
+        state = staged(ch, state, limit, () if st.unrolled else _compaction_sizes(num))
+        y, s_cbf, lam_cbf, iterations = state.y, state.s[0], state.lam[0], state.iterations
+    lam_c = _active(lam_cbf, s_cbf)
+    g, a, _ = _derivatives(ch, st, y, lanes, curvature=False)
+    viol, res = make_step(ch)[1](y, lam_c, g, a)
+    return _diff(y), lam_c / cbar, iterations, viol, res
 
 
 def _lanes_last(fn):

@@ -1,0 +1,649 @@
+"""The interior point's iterations as one fused Pallas (Triton) kernel per solve, for GPUs.
+
+On a GPU the lane-layout kernel of `jaxsafe.solvers.interior` is a `while_loop` whose
+every iteration is dozens of small XLA kernels and a device-to-host copy of the loop's
+predicate, so an iteration costs its launches whatever the batch (about 0.1 ms on an H100,
+docs/solvers.md). Here the whole loop runs inside one Triton program per block of `BLOCK`
+lanes, each lane a thread: every per-lane quantity is a (BLOCK,) vector, and the lane
+layout's arrays are rows of a per-program scratch block in the card's memory (Triton's
+register blocks need power-of-two shapes, which (3, H, K) are not, and have no slices or
+shifts). Loops over the H points are `fori_loop`s over those rows, loops over the three
+components and the K obstacles are unrolled; a fully unrolled kernel (every point's
+arithmetic written out) did not finish compiling in 520 s on an H100.
+
+The iterate is the lane-layout kernel's, term by term: its start (computed there, in XLA),
+its step (derivatives, slack reset, Newton blocks, block Cholesky with the Gauss-Newton
+fallback, Mehrotra's two directions, fraction-to-boundary steps), its KKT test and
+`problem.iterate`'s freezing of finished lanes. The chain's rows come from the weights of
+`jaxsafe.barriers.chain_weights` and the distance's derivatives from
+`jaxsafe.geometry.approx_distance_derivatives_by_component`, the functions the lane-layout
+kernel calls. Only the order of floating-point sums differs, so the two agree to rounding
+(tests/test_interior_fused.py, through Pallas's interpreter on the CPU).
+
+Notation as in `jaxsafe.solvers.interior`: H points y_1..y_H (rows index them 0..H-1),
+K obstacles, Hc CBF transitions; the R rows are the chain's (j, k) at j K + k, then, with
+bounds, hi - delta and delta - lo at (i, j), i H + j after them.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as pltriton
+
+from jaxsafe import geometry
+from jaxsafe.solvers import interior
+
+__all__ = ["BLOCK", "iterate"]
+
+# Lanes per Triton program: one warp, a lane per thread.
+BLOCK = 32
+_NUM_WARPS = 1
+# The lower triangle of a symmetric 3x3 block, row by row.
+_TRI = ((0, 0), (1, 0), (1, 1), (2, 0), (2, 1), (2, 2))
+_T = {pm: t for t, pm in enumerate(_TRI)}
+
+
+def _total(terms):
+    return functools.reduce(jnp.add, terms)
+
+
+class _Rows:
+    """Named per-lane arrays as consecutive rows of a (rows, lanes) block, row-major."""
+
+    def __init__(self, shapes):
+        self.offset, self.shape, rows = {}, {}, 0
+        for name, shape in shapes:
+            self.offset[name], self.shape[name] = rows, shape
+            rows += math.prod(shape)
+        self.rows = rows
+
+    def index(self, name, *idx):
+        """The row of name[idx]; idx may hold traced ints."""
+        flat = 0
+        for i, n in zip(idx, self.shape[name], strict=True):
+            flat = flat * n + i
+        return self.offset[name] + flat
+
+
+def _num_rows(st):
+    return st.hc * st.k + (6 * st.h if st.has_bound else 0)
+
+
+def _input_rows(st):
+    h, k, r = st.h, st.k, _num_rows(st)
+    bounds = [("lo", (3, h)), ("hi", (3, h))] if st.has_bound else []
+    return _Rows(
+        [
+            ("pbar", (3, h + 1)),
+            ("c", (3,)),
+            ("wp", ()),
+            ("wn", ()),
+            ("centers", (3, k)),
+            ("radii", (k,)),
+            ("semi_axes", (3,)),
+            ("d_safe", ()),
+            ("tol", ()),
+            ("feas_tol", ()),
+            *bounds,
+            ("y", (3, h)),
+            ("s", (r,)),
+            ("lam", (r,)),
+        ]
+    )
+
+
+def _scratch_rows(st):
+    h, k, r = st.h, st.k, _num_rows(st)
+    per_row = ["s", "lam", "g", "s0", "sig", "rp", "v", "ds", "dl", "dsa", "dla"]
+    per_point = ["y", "gf", "rhs", "z", "dy"]
+    return _Rows(
+        [(name, (r,)) for name in per_row]
+        + [(name, (3, h)) for name in per_point]
+        + [("vals", (h + 1, k)), ("a", (3, h + 1, k)), ("cv", (6, h + 1, k))]
+        + [("diag", (6, h)), ("curv", (6, h)), ("linv", (6, h)), ("sub", (9, h)), ("b", (9, h))]
+    )
+
+
+def _output_rows(st):
+    return _Rows([("y", (3, st.h)), ("s_cbf", (st.hc * st.k,)), ("lam_cbf", (st.hc * st.k,))])
+
+
+def _fori(lo, hi, body, init=0):
+    return jax.lax.fori_loop(lo, hi, body, init)
+
+
+def _make_kernel(st, max_iters, mu_min, dtype):
+    """The Triton kernel body for the static settings `st` (`interior._Static`)."""
+    h, k, hc = st.h, st.k, st.hc
+    ncbf = hc * k
+    nrows = _num_rows(st)
+    ins, scr, outs = _input_rows(st), _scratch_rows(st), _output_rows(st)
+    f32 = dtype == jnp.float32
+
+    def row_cbf(j, q):
+        return j * k + q
+
+    def row_hi(i, j):
+        return ncbf + i * h + j
+
+    def row_lo(i, j):
+        return ncbf + 3 * h + i * h + j
+
+    def kernel(x_ref, n_ref, out_ref, iters_ref, s_ref):
+        def xin(name, *idx):
+            return x_ref[ins.index(name, *idx), :]
+
+        def get(name, *idx):
+            return s_ref[scr.index(name, *idx), :]
+
+        def put(name, idx, value):
+            s_ref[scr.index(name, *idx), :] = value
+
+        limit = jnp.minimum(n_ref[0, :], max_iters)
+        warm = n_ref[1, :] > 0
+        c = [xin("c", i) for i in range(3)]
+        wp, wn = xin("wp"), xin("wn")
+        centers = [[xin("centers", i, q) for q in range(k)] for i in range(3)]
+        radii = [xin("radii", q) for q in range(k)]
+        semi = [xin("semi_axes", i) for i in range(3)]
+        d_safe, tol, feas_tol = xin("d_safe"), xin("tol"), xin("feas_tol")
+        cbar = (c[0] + c[1] + c[2]) / 3.0
+        scale = [c[i] / cbar for i in range(3)]
+        zero = jnp.zeros_like(wn)
+        true = zero == zero
+
+        def prev(j):
+            """The index j - 1, clamped (its value is masked where j = 0)."""
+            return jnp.maximum(j - 1, 0)
+
+        def chain_next(j):
+            """The CBF transition j + 1, clamped (masked where j + 1 >= Hc)."""
+            return jnp.minimum(j + 1, hc - 1)
+
+        def adjoint(name, j):
+            """w_now v[j] + w_prev v[j+1] over the chain rows of `name` at point j (zero
+            past Hc): the coefficients of a[:, j+1] in J^T v."""
+            jc = jnp.minimum(j, hc - 1)
+            return [
+                jnp.where(j < hc, wn * get(name, row_cbf(jc, q)), 0.0)
+                + jnp.where(j + 1 < hc, wp * get(name, row_cbf(chain_next(j), q)), 0.0)
+                for q in range(k)
+            ]
+
+        def delta(name, i, j):
+            return get(name, i, j) - jnp.where(j > 0, get(name, i, prev(j)), 0.0)
+
+        def derivatives():
+            """Rows g, a = c grad B / cbar and the curvatures c c^T hess B / cbar at y."""
+
+            def point(j, carry):
+                pos = [
+                    xin("pbar", i, j) + jnp.where(j > 0, c[i] * get("y", i, prev(j)), 0.0)
+                    for i in range(3)
+                ]
+                for q in range(k):
+                    v = [centers[i][q] - pos[i] for i in range(3)]
+                    d, grad, hess = geometry.approx_distance_derivatives_by_component(
+                        v, semi, radii[q]
+                    )
+                    put("vals", (j, q), d - d_safe)
+                    for i in range(3):
+                        put("a", (i, j, q), grad[i] * scale[i])
+                    if st.curvature:
+                        for t, (i, m) in enumerate(_TRI):
+                            put("cv", (t, j, q), hess[i][m] * (scale[i] * c[m]))
+                return carry
+
+            _fori(0, h + 1, point)
+
+            def chain(j, carry):
+                for q in range(k):
+                    now, before = get("vals", j + 1, q), get("vals", j, q)
+                    put("g", (row_cbf(j, q),), (wn * now + wp * before) / cbar)
+                return carry
+
+            _fori(0, hc, chain)
+            if st.has_bound:
+
+                def box(j, carry):
+                    for i in range(3):
+                        dv = delta("y", i, j)
+                        put("g", (row_hi(i, j),), xin("hi", i, j) - dv)
+                        put("g", (row_lo(i, j),), dv - xin("lo", i, j))
+                    return carry
+
+                _fori(0, h, box)
+
+        def test():
+            """`interior`'s test at (y, s, lam): violation <= feas_tol and KKT residual <=
+            tol, with the multipliers of the rows whose slack is below them."""
+
+            def lam_c(r):
+                lv, sv = get("lam", r), get("s", r)
+                return jnp.where(lv > sv, lv, 0.0)
+
+            def back(t, carry):
+                # J_delta^T lam_c: the reverse cumulative sum of J_y^T lam_c over points.
+                j = h - 1 - t
+                totals, stat, biggest = list(carry[:3]), carry[3], carry[4]
+                jc = jnp.minimum(j, hc - 1)
+                w = [
+                    jnp.where(j < hc, wn * lam_c(row_cbf(jc, q)), 0.0)
+                    + jnp.where(j + 1 < hc, wp * lam_c(row_cbf(chain_next(j), q)), 0.0)
+                    for q in range(k)
+                ]
+                for i in range(3):
+                    totals[i] = totals[i] + _total([w[q] * get("a", i, j + 1, q) for q in range(k)])
+                    target = totals[i]
+                    if st.has_bound:
+                        target = jnp.minimum(jnp.maximum(target, xin("lo", i, j)), xin("hi", i, j))
+                    dv = delta("y", i, j)
+                    stat = jnp.maximum(stat, jnp.abs(dv - target))
+                    biggest = jnp.maximum(biggest, jnp.abs(dv))
+                return (*totals, stat, biggest)
+
+            _, _, _, stat, biggest = _fori(0, h, back, (zero,) * 5)
+
+            def chain_rows(r, carry):
+                viol, comp = carry
+                gv = get("g", r)
+                viol = jnp.maximum(viol, -gv * cbar)
+                comp = jnp.maximum(comp, jnp.abs((lam_c(r) / cbar) * (gv * cbar)))
+                return viol, comp
+
+            viol, comp = _fori(0, ncbf, chain_rows, (zero, zero))
+            if st.has_bound:
+                viol = _fori(ncbf, nrows, lambda r, v: jnp.maximum(v, -get("g", r)), viol)
+            size = 1.0 + biggest
+            res = jnp.maximum(stat / size, comp / (size * size))
+            return (viol <= feas_tol) & (res <= tol)
+
+        def reset(r, total):
+            """Slack reset, the barrier weights sigma, r_p = g - s; sums s * lam."""
+            sv, gv, lv = get("s", r), get("g", r), get("lam", r)
+            s0 = jnp.maximum(sv, gv)
+            if f32:
+                s0 = jnp.where(r < ncbf, jnp.maximum(s0, lv / interior._SIGMA_MAX_F32), s0)
+            put("s0", (r,), s0)
+            put("sig", (r,), lv / s0)
+            put("rp", (r,), gv - s0)
+            return total + s0 * lv
+
+        def blocks(j, carry):
+            """Block row j of T + J^T diag(sigma) J and of the curvature sum_k w_jk curv_jk."""
+            jc = jnp.minimum(j, hc - 1)
+            sig = [jnp.where(j < hc, get("sig", row_cbf(jc, q)), 0.0) for q in range(k)]
+            sig_next = [
+                jnp.where(j + 1 < hc, get("sig", row_cbf(chain_next(j), q)), 0.0) for q in range(k)
+            ]
+            weight = [wn * wn * sig[q] + wp * wp * sig_next[q] for q in range(k)]
+            a1 = [[get("a", i, j + 1, q) for q in range(k)] for i in range(3)]
+            a0 = [[get("a", i, j, q) for q in range(k)] for i in range(3)]
+            diag = {
+                (i, m): _total([weight[q] * a1[i][q] * a1[m][q] for q in range(k)]) for i, m in _TRI
+            }
+            sub = {
+                (p, m): wn * wp * _total([sig[q] * a1[p][q] * a0[m][q] for q in range(k)])
+                for p in range(3)
+                for m in range(3)
+            }
+            jn = jnp.minimum(j + 1, h - 1)
+            for i in range(3):
+                if st.has_bound:
+                    own = 1.0 + get("sig", row_hi(i, j)) + get("sig", row_lo(i, j))
+                    nxt = 1.0 + get("sig", row_hi(i, jn)) + get("sig", row_lo(i, jn))
+                else:  # vectors: Pallas's Triton lowering mistypes a select of scalars
+                    own = nxt = zero + 1.0
+                diag[(i, i)] = diag[(i, i)] + own + jnp.where(j + 1 < h, nxt, 0.0)
+                sub[(i, i)] = sub[(i, i)] - own
+            for t, pm in enumerate(_TRI):
+                put("diag", (t, j), diag[pm])
+            for p in range(3):
+                for m in range(3):
+                    put("sub", (3 * p + m, j), sub[(p, m)])
+            if st.curvature:
+                w = adjoint("lam", j)
+                for t in range(6):
+                    put("curv", (t, j), _total([w[q] * get("cv", t, j + 1, q) for q in range(k)]))
+            return carry
+
+        def cholesky(use_curvature):
+            """The block Cholesky's forward sweep: Linv_j and B_j = sub_j Linv_{j-1}^T;
+            carries Linv_{j-1} and whether every Linv so far is finite."""
+
+            def body(j, carry):
+                before, finite = carry[:6], carry[6]
+                lp = [[before[_T[(p, q)]] for q in range(p + 1)] for p in range(3)]
+                d = {pm: get("diag", t, j) for t, pm in enumerate(_TRI)}
+                if st.curvature:
+                    d = {
+                        pm: jnp.where(use_curvature, d[pm] - get("curv", _T[pm], j), d[pm])
+                        for pm in _TRI
+                    }
+                e = [
+                    [jnp.where(j > 0, get("sub", 3 * p + m, j), 0.0) for m in range(3)]
+                    for p in range(3)
+                ]
+                b = [
+                    [_total([e[p][r] * lp[q][r] for r in range(q + 1)]) for q in range(3)]
+                    for p in range(3)
+                ]
+                m = [
+                    [
+                        d[(p, q)] - _total([b[p][r] * b[q][r] for r in range(3)])
+                        for q in range(p + 1)
+                    ]
+                    for p in range(3)
+                ]
+                linv = interior._chol3_inv(m)
+                flat = [linv[p][q] for p, q in _TRI]
+                for t in range(6):
+                    put("linv", (t, j), flat[t])
+                for p in range(3):
+                    for q in range(3):
+                        put("b", (3 * p + q, j), b[p][q])
+                finite = functools.reduce(
+                    jnp.logical_and, [finite] + [jnp.isfinite(x) for x in flat]
+                )
+                return (*flat, finite)
+
+            return body
+
+        def linv_at(j):
+            flat = [get("linv", t, j) for t in range(6)]
+            return [[flat[_T[(p, q)]] for q in range(p + 1)] for p in range(3)]
+
+        def forward(j, z_prev):
+            li = linv_at(j)
+            t = [
+                get("rhs", p, j) - _total([get("b", 3 * p + q, j) * z_prev[q] for q in range(3)])
+                for p in range(3)
+            ]
+            z = [_total([li[p][q] * t[q] for q in range(p + 1)]) for p in range(3)]
+            for p in range(3):
+                put("z", (p, j), z[p])
+            return tuple(z)
+
+        def backward(t_, x_next):
+            j = h - 1 - t_
+            li = linv_at(j)
+            jn = jnp.minimum(j + 1, h - 1)
+            bn = [
+                [jnp.where(j + 1 < h, get("b", 3 * q + p, jn), 0.0) for p in range(3)]
+                for q in range(3)
+            ]
+            t = [
+                get("z", p, j) - _total([bn[q][p] * x_next[q] for q in range(3)]) for p in range(3)
+            ]
+            x = [_total([li[q][p] * t[q] for q in range(p, 3)]) for p in range(3)]
+            for p in range(3):
+                put("dy", (p, j), x[p])
+            return tuple(x)
+
+        def direction(corrector, mu):
+            """The Newton direction for s lam -> 0 (affine) or mu - ds_a dlam_a (corrector)
+            into ds, dl (dsa, dla for the affine one), dy; returns the fraction-to-boundary
+            step lengths (primal, dual)."""
+            ds_name, dl_name = ("ds", "dl") if corrector else ("dsa", "dla")
+
+            def target_over_s(r):
+                if not corrector:
+                    return 0.0
+                return (mu - get("dsa", r) * get("dla", r)) / get("s0", r)
+
+            def rows_v(r, carry):
+                put("v", (r,), target_over_s(r) - get("sig", r) * get("rp", r))
+                return carry
+
+            _fori(0, nrows, rows_v)
+
+            def rhs(j, carry):
+                w = adjoint("v", j)
+                jn = jnp.minimum(j + 1, h - 1)
+                for i in range(3):
+                    val = _total([w[q] * get("a", i, j + 1, q) for q in range(k)])
+                    if st.has_bound:
+                        own = get("v", row_lo(i, j)) - get("v", row_hi(i, j))
+                        nxt = get("v", row_lo(i, jn)) - get("v", row_hi(i, jn))
+                        val = val + (own - jnp.where(j + 1 < h, nxt, 0.0))
+                    put("rhs", (i, j), val - get("gf", i, j))
+                return carry
+
+            _fori(0, h, rhs)
+            _fori(0, h, forward, (zero,) * 3)
+            _fori(0, h, backward, (zero,) * 3)
+
+            def chain_ds(j, carry):
+                for q in range(k):
+                    own = _total([get("a", i, j + 1, q) * get("dy", i, j) for i in range(3)])
+                    before = _total([get("a", i, j, q) * get("dy", i, prev(j)) for i in range(3)])
+                    r = row_cbf(j, q)
+                    jd = wn * own + wp * jnp.where(j > 0, before, 0.0)
+                    put(ds_name, (r,), jd + get("rp", r))
+                return carry
+
+            _fori(0, hc, chain_ds)
+            if st.has_bound:
+
+                def box_ds(j, carry):
+                    for i in range(3):
+                        dd = delta("dy", i, j)
+                        put(ds_name, (row_hi(i, j),), -dd + get("rp", row_hi(i, j)))
+                        put(ds_name, (row_lo(i, j),), dd + get("rp", row_lo(i, j)))
+                    return carry
+
+                _fori(0, h, box_ds)
+
+            def rows_dl(r, carry):
+                alpha_p, alpha_d = carry
+                s0, lv, ds = get("s0", r), get("lam", r), get(ds_name, r)
+                dl = target_over_s(r) - lv - get("sig", r) * ds
+                put(dl_name, (r,), dl)
+                tau = interior._TAU
+                alpha_p = jnp.minimum(
+                    alpha_p, jnp.where(ds < 0, -tau * s0 / jnp.where(ds < 0, ds, -1.0), jnp.inf)
+                )
+                alpha_d = jnp.minimum(
+                    alpha_d, jnp.where(dl < 0, -tau * lv / jnp.where(dl < 0, dl, -1.0), jnp.inf)
+                )
+                return alpha_p, alpha_d
+
+            return _fori(0, nrows, rows_dl, (zero + 1.0, zero + 1.0))
+
+        def step(k_lane):
+            """Measures the state and writes the next iterate's direction; returns the
+            test at the state, the step lengths and whether the step is finite."""
+            derivatives()
+            ok = test()
+            mu_now = _fori(0, nrows, reset, zero) / nrows
+            _fori(0, h, blocks)
+            use_curvature = warm | (k_lane >= interior._GAUSS_NEWTON_ITERS)
+            start = (zero,) * 6 + (true,)
+            finite = _fori(0, h, cholesky(use_curvature), start)[6]
+            if st.curvature:
+                # Lanes whose curvature matrix is not positive definite take a Gauss-Newton
+                # step; the sweep is repeated only where a lane of the block needs it.
+                again = h * (1 - jnp.min(jnp.where(finite, 1, 0)))
+                _fori(0, again, cholesky(use_curvature & finite), start)
+
+            def grad_f(j, carry):
+                jn = jnp.minimum(j + 1, h - 1)
+                for i in range(3):
+                    nxt = jnp.where(j + 1 < h, get("y", i, jn) - get("y", i, j), 0.0)
+                    put("gf", (i, j), delta("y", i, j) - nxt)
+                return carry
+
+            _fori(0, h, grad_f)
+            ap, ad = direction(False, None)
+
+            def affine_mu(r, total):
+                s_a = get("s0", r) + ap * get("dsa", r)
+                return total + s_a * (get("lam", r) + ad * get("dla", r))
+
+            mu_aff = _fori(0, nrows, affine_mu, zero) / nrows
+            tiny = jnp.finfo(dtype).tiny
+            ratio = jnp.minimum(jnp.maximum(mu_aff / jnp.maximum(mu_now, tiny), 0.0), 1.0)
+            mu = jnp.maximum(ratio**3 * mu_now, mu_min)
+            alpha_p, alpha_d = direction(True, mu)
+
+            def rows_finite(r, fin):
+                s_new = get("s0", r) + alpha_p * get("ds", r)
+                l_new = get("lam", r) + alpha_d * get("dl", r)
+                return fin & jnp.isfinite(s_new) & jnp.isfinite(l_new)
+
+            def points_finite(j, fin):
+                for i in range(3):
+                    fin = fin & jnp.isfinite(get("y", i, j) + alpha_p * get("dy", i, j))
+                return fin
+
+            fin = _fori(0, h, points_finite, _fori(0, nrows, rows_finite, true))
+            return ok, alpha_p, alpha_d, fin
+
+        def live(carry):
+            _, done, k_lane = carry
+            return ~done & (k_lane < limit)
+
+        def advance(carry):
+            iterations, done, k_lane = carry
+            ok, alpha_p, alpha_d, fin = step(k_lane)
+            running = live(carry)
+            passed = ok & running
+            moved = running & ~ok
+            write = moved & fin
+
+            def rows_update(r, c_):
+                put("s", (r,), jnp.where(write, get("s0", r) + alpha_p * get("ds", r), get("s", r)))
+                lam_new = get("lam", r) + alpha_d * get("dl", r)
+                put("lam", (r,), jnp.where(write, lam_new, get("lam", r)))
+                return c_
+
+            def points_update(j, c_):
+                for i in range(3):
+                    y_new = get("y", i, j) + alpha_p * get("dy", i, j)
+                    put("y", (i, j), jnp.where(write, y_new, get("y", i, j)))
+                return c_
+
+            _fori(0, nrows, rows_update)
+            _fori(0, h, points_update)
+            return (
+                jnp.where(passed, k_lane, iterations),
+                done | passed,
+                jnp.where(moved, k_lane + 1, k_lane),
+            )
+
+        def copy_in(r, c_):
+            s_ref[scr.index("s", r), :] = x_ref[ins.index("s", r), :]
+            s_ref[scr.index("lam", r), :] = x_ref[ins.index("lam", r), :]
+            return c_
+
+        _fori(0, nrows, copy_in)
+        for i in range(3):
+            for j in range(h):
+                put("y", (i, j), xin("y", i, j))
+        zero_i = jnp.zeros_like(limit)
+        iterations, _, _ = jax.lax.while_loop(
+            lambda cr: jnp.max(jnp.where(live(cr), 1, 0)) > 0,
+            advance,
+            (limit, zero_i > 0, zero_i),
+        )
+        for i in range(3):
+            for j in range(h):
+                out_ref[outs.index("y", i, j), :] = get("y", i, j)
+
+        def copy_out(r, c_):
+            out_ref[outs.index("s_cbf", r), :] = get("s", r)
+            out_ref[outs.index("lam_cbf", r), :] = get("lam", r)
+            return c_
+
+        _fori(0, ncbf, copy_out)
+        iters_ref[0, :] = iterations
+
+    return kernel
+
+
+def iterate(st, max_iters, ch, y, s, lam, limit, mu_min, interpret=False):
+    """`problem.iterate` of the interior point's step from the start (y, s, lam), fused.
+
+    Args:
+      st: the kernel's static settings (`interior._Static`); the approximate distance.
+      max_iters: the static iteration budget.
+      ch: the chain (`interior._Chain`), lanes trailing (*L), L = () for one chunk.
+      y: (3, H, *L) the start, action units; s, lam: the rows' slacks and multipliers (a
+        tuple: the chain's rows (Hc, K, *L), then, with bounds, the hi and lo rows
+        (3, H, *L)).
+      limit: (*L) int, each lane's iteration bound (at most max_iters).
+      mu_min: the centring floor (a Python float).
+      interpret: run the kernel in Pallas's interpreter (any backend; for tests).
+    Returns:
+      y (3, H, *L), the chain rows' slacks and multipliers (Hc, K, *L), and the iteration
+      at which each lane's test passed ((*L) int; its budget where it never did).
+    """
+    lanes = ch.wp.shape
+    dtype = y.dtype
+    num = math.prod(lanes)
+    padded = -(-num // BLOCK) * BLOCK
+    fields = {
+        "pbar": ch.pbar, "c": ch.c, "wp": ch.wp, "wn": ch.wn, "centers": ch.centers,
+        "radii": ch.radii, "semi_axes": ch.semi_axes, "d_safe": ch.d_safe, "tol": ch.tol,
+        "feas_tol": ch.feas_tol, "lo": ch.lo, "hi": ch.hi, "y": y,
+    }  # fmt: skip
+
+    def rows(x, shape):
+        x = jnp.broadcast_to(jnp.asarray(x, dtype), shape + lanes)
+        x = x.reshape((math.prod(shape), num))
+        return jnp.concatenate([x, jnp.repeat(x[:, :1], padded - num, axis=1)], axis=1)
+
+    ins = _input_rows(st)
+    packed = []
+    for name, shape in ins.shape.items():
+        if name in ("s", "lam"):
+            parts = s if name == "s" else lam
+            packed.append(jnp.concatenate([rows(p, p.shape[: p.ndim - len(lanes)]) for p in parts]))
+        else:
+            packed.append(rows(fields[name], shape))
+    packed = jnp.concatenate(packed)
+    ints = jnp.concatenate(
+        [
+            _int_rows(limit, lanes, num, padded),
+            _int_rows(ch.warm, lanes, num, padded),
+        ]
+    )
+    outs, scratch = _output_rows(st), _scratch_rows(st)
+    spec = functools.partial(pl.BlockSpec, index_map=lambda i: (0, i))
+    out, iterations, _ = pl.pallas_call(
+        _make_kernel(st, max_iters, mu_min, dtype),
+        out_shape=(
+            jax.ShapeDtypeStruct((outs.rows, padded), dtype),
+            jax.ShapeDtypeStruct((1, padded), jnp.int32),
+            jax.ShapeDtypeStruct((scratch.rows, padded), dtype),
+        ),
+        grid=(padded // BLOCK,),
+        in_specs=[spec((ins.rows, BLOCK)), spec((2, BLOCK))],
+        out_specs=[spec((outs.rows, BLOCK)), spec((1, BLOCK)), spec((scratch.rows, BLOCK))],
+        interpret=interpret,
+        compiler_params=pltriton.CompilerParams(num_warps=_NUM_WARPS, num_stages=1),
+        name="jaxsafe_interior_point",
+    )(packed, ints)
+    hck = st.hc * st.k
+
+    def unpack(name, shape):
+        start = outs.offset[name]
+        return out[start : start + math.prod(shape), :num].reshape(shape + lanes)
+
+    return (
+        unpack("y", (3, st.h)),
+        unpack("s_cbf", (hck,)).reshape((st.hc, st.k) + lanes),
+        unpack("lam_cbf", (hck,)).reshape((st.hc, st.k) + lanes),
+        iterations[0, :num].reshape(lanes),
+    )
+
+
+def _int_rows(x, lanes, num, padded):
+    """(1, padded) int32 of a per-lane array, the padding copies of lane 0."""
+    x = jnp.broadcast_to(x, lanes).astype(jnp.int32).reshape((1, num))
+    return jnp.concatenate([x, jnp.repeat(x[:, :1], padded - num, axis=1)], axis=1)

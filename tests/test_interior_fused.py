@@ -1,0 +1,139 @@
+"""The fused interior-point kernel (`jaxsafe.solvers.interior_fused`) against the XLA one.
+
+Both run the same iterations from the same start, so on the same problems they must give
+the same iterates up to the order of floating-point sums. Run here through Pallas's
+interpreter (the CPU has no Triton); on a GPU `Interior(kernel="pallas")` compiles the
+same kernel with Triton (benchmarks/solver_vs_slsqp.py's "interior-pallas" and
+"interior-xla" rows compare the two there). Small shapes (H = 4, K = 2) keep the
+interpreted program's compile short; the kernel's loops are the same for any H and K.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxsafe
+from jaxsafe.solvers import interior
+
+H, K = 4, 2
+
+
+def _random_problems(n, seed, dtype):
+    """n chunks of H steps pulled through K spheres placed on and beside their paths, with
+    gamma in [0.2, 1] and d_safe in [0, 0.05] m drawn per chunk."""
+    rng = np.random.default_rng(seed)
+    actions = rng.normal(0.0, 0.3, (n, H, 7))
+    actions[:, :, 0] += rng.uniform(5.0, 10.0, (n, 1))  # 0.05-0.1 m a step along x
+    p0 = rng.normal(0.0, 0.01, (n, 3))
+    along = rng.uniform(0.2, 0.35, (n, K, 1)) * np.array([1.0, 0.0, 0.0])
+    centers = p0[:, None] + along + rng.normal(0.0, 0.04, (n, K, 3))
+    radii = rng.uniform(0.02, 0.05, (n, K))
+    gamma = rng.uniform(0.2, 1.0, n)
+    d_safe = rng.uniform(0.0, 0.05, n)
+    as_array = functools.partial(jnp.asarray, dtype=dtype)
+    return tuple(map(as_array, (actions, p0, centers, radii, gamma, d_safe)))
+
+
+def _solver(kernel, mode, action_bound, args):
+    """`correct` by the interior point alone, vmapped, compiled for `args`. The fused
+    kernel's interpreted program (thousands of operations on 32-lane vectors) compiles at
+    XLA's lowest backend optimisation level, in half the time; that changes its speed, not
+    its arithmetic."""
+    predictor = jaxsafe.SingleIntegrator()
+    method = interior.Interior(kernel=kernel)
+
+    def one(a, p, c, r, gamma, d_safe):
+        config = jaxsafe.SafetyConfig(gamma=gamma, d_safe=d_safe)
+        return jaxsafe.correct(
+            a,
+            p,
+            jaxsafe.Spheres(c, r),
+            config,
+            predictor,
+            method=method,
+            mode=mode,
+            action_bound=action_bound,
+            polish=False,
+        )
+
+    options = {"xla_backend_optimization_level": 0} if kernel == "pallas" else None
+    return jax.jit(jax.vmap(one)).lower(*args).compile(compiler_options=options)
+
+
+def _agree(fused, xla):
+    # float64: the two kernels' sums run in different orders, so their iterates differ by
+    # rounding, about 1e-16 relative per operation, amplified by the Newton matrix's
+    # conditioning (lam / s up to about 1e10 near the end): deltas agree to well under
+    # 1e-6 action units and every lane stops at the same iteration, unless it stops on
+    # the other side of the KKT tolerance (then one iteration apart).
+    statuses = np.asarray(xla.status)
+    assert (statuses == jaxsafe.Status.SUCCESS).mean() >= 0.75  # mostly solved problems
+    assert (np.asarray(xla.iterations) > interior._GAUSS_NEWTON_ITERS).sum() >= 5  # curvature
+    np.testing.assert_array_equal(np.asarray(fused.status), statuses)
+    assert np.abs(np.asarray(fused.iterations) - np.asarray(xla.iterations)).max() <= 1
+    np.testing.assert_allclose(fused.delta, xla.delta, atol=1e-6, rtol=0)
+    np.testing.assert_allclose(fused.max_violation, xla.max_violation, atol=1e-9)
+
+
+def test_fused_kernel_takes_the_xla_kernels_iterates_and_keeps_lanes_apart(x64):
+    # The chain over the whole chunk, with the box rows. 48 chunks: a block of 32 lanes and
+    # one of 16 padded with 16 copies of the batch's first chunk.
+    args = _random_problems(48, 7, jnp.float64)
+    fused_solve = _solver("pallas", "trajectory", 1.5, args)
+    fused = fused_solve(*args)
+    _agree(fused, _solver("xla", "trajectory", 1.5, args)(*args))
+    # Each lane's iterates are its own: permuted chunks (so other blocks, other
+    # neighbours and other padding) give the permuted answers, bit for bit.
+    perm = np.random.default_rng(0).permutation(48)
+    permuted = fused_solve(*[x[perm] for x in args])
+    np.testing.assert_array_equal(permuted.delta, np.asarray(fused.delta)[perm])
+    np.testing.assert_array_equal(permuted.iterations, np.asarray(fused.iterations)[perm])
+
+
+def test_fused_kernel_single_step_without_bounds(x64):
+    # Only the chain's first row, no box rows: the Newton blocks beyond row 0 hold the
+    # objective alone.
+    args = _random_problems(48, 9, jnp.float64)
+    _agree(
+        _solver("pallas", "single_step", None, args)(*args),
+        _solver("xla", "single_step", None, args)(*args),
+    )
+
+
+def test_pallas_kernel_needs_the_approximate_distance():
+    a = jnp.zeros((H, 7)).at[:, 0].set(3.0)
+    config = jaxsafe.SafetyConfig(distance="exact")
+    with pytest.raises(ValueError, match="approximate distance"):
+        jaxsafe.correct(
+            a,
+            jnp.zeros(3),
+            jaxsafe.Spheres(jnp.asarray([[0.06, 0.0, 0.0]]), jnp.asarray([0.02])),
+            config,
+            jaxsafe.SingleIntegrator(),
+            method=interior.Interior(kernel="pallas"),
+        )
+    with pytest.raises(ValueError, match="Interior.kernel"):
+        jaxsafe.correct(
+            a,
+            jnp.zeros(3),
+            jaxsafe.Spheres(jnp.asarray([[0.06, 0.0, 0.0]]), jnp.asarray([0.02])),
+            config,
+            jaxsafe.SingleIntegrator(),
+            method=interior.Interior(kernel="triton"),
+        )
+
+
+def test_kernel_choice(monkeypatch):
+    # "auto" is the XLA kernel on every backend (docs/solvers.md says why); "pallas" asks
+    # for the fused kernel, except where derivatives run through the iterations.
+    st = interior._Static(10, 2, 10, False, True, "approximate", False)
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert not interior._fused(st, "auto")
+    assert not interior._fused(st, "xla")
+    assert interior._fused(st, "pallas")
+    assert not interior._fused(st._replace(unrolled=True), "pallas")
