@@ -5,6 +5,8 @@
   sqp        sequential projection (dense; any predictor; the fallbacks' polish)
   auglag     safeguarded augmented Lagrangian (dense; any predictor)
   interior   primal-dual interior point on the banded problem of an `AffinePredictor`
+  interior_fused  the interior point's iterations as one Pallas (Triton) kernel per solve,
+             for GPUs (`Interior(kernel="pallas")`)
   linearized sequential linearisation of a costly predictor (an MJX rollout), each
              round's model solved by a dense method
   api        `correct`: validation, the choice of method ("auto": by the predictor's

@@ -770,18 +770,21 @@ def _solve_lanes(
     if budget is not None:
         limit = jnp.minimum(jnp.broadcast_to(budget, lanes), limit)
     if _fused(st, opts.method.kernel):
-        # Imported here: the fused kernel builds on this module's constants and step.
+        # Imported here: only this path needs Pallas.
         from jaxsafe.solvers import interior_fused
 
+        step_of = interior_fused.Step(
+            _TAU, _SIGMA_MAX_F32, _GAUSS_NEWTON_ITERS, _mu_min(dtype), _chol3_inv
+        )
         y, s_cbf, lam_cbf, iterations = interior_fused.iterate(
             st,
             opts.max_iters,
+            step_of,
             ch,
             state.y,
             state.s,
             state.lam,
             limit,
-            _mu_min(dtype),
             interpret=jax.default_backend() != "gpu",
         )
     else:

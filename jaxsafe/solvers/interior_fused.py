@@ -29,6 +29,8 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -36,9 +38,8 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as pltriton
 
 from jaxsafe import geometry
-from jaxsafe.solvers import interior
 
-__all__ = ["BLOCK", "iterate"]
+__all__ = ["BLOCK", "Step", "iterate"]
 
 # Lanes per Triton program: one warp, a lane per thread.
 BLOCK = 32
@@ -46,6 +47,17 @@ _NUM_WARPS = 1
 # The lower triangle of a symmetric 3x3 block, row by row.
 _TRI = ((0, 0), (1, 0), (1, 1), (2, 0), (2, 1), (2, 2))
 _T = {pm: t for t, pm in enumerate(_TRI)}
+
+
+class Step(NamedTuple):
+    """The interior point's step settings and closed forms (`jaxsafe.solvers.interior`
+    hands over its own, so that both kernels take one step)."""
+
+    tau: float  # fraction to the boundary
+    sigma_max_f32: float  # the largest barrier weight of a chain row in float32
+    gauss_newton_iters: int  # cold-start iterations without the Lagrangian curvature
+    mu_min: float  # the centring target's floor
+    chol3_inv: Callable  # L^{-1} of a symmetric 3x3 block's Cholesky factor
 
 
 def _total(terms):
@@ -117,7 +129,7 @@ def _fori(lo, hi, body, init=0):
     return jax.lax.fori_loop(lo, hi, body, init)
 
 
-def _make_kernel(st, max_iters, mu_min, dtype):
+def _make_kernel(st, max_iters, step_of, dtype):
     """The Triton kernel body for the static settings `st` (`interior._Static`)."""
     h, k, hc = st.h, st.k, st.hc
     ncbf = hc * k
@@ -268,7 +280,7 @@ def _make_kernel(st, max_iters, mu_min, dtype):
             sv, gv, lv = get("s", r), get("g", r), get("lam", r)
             s0 = jnp.maximum(sv, gv)
             if f32:
-                s0 = jnp.where(r < ncbf, jnp.maximum(s0, lv / interior._SIGMA_MAX_F32), s0)
+                s0 = jnp.where(r < ncbf, jnp.maximum(s0, lv / step_of.sigma_max_f32), s0)
             put("s0", (r,), s0)
             put("sig", (r,), lv / s0)
             put("rp", (r,), gv - s0)
@@ -340,7 +352,7 @@ def _make_kernel(st, max_iters, mu_min, dtype):
                     ]
                     for p in range(3)
                 ]
-                linv = interior._chol3_inv(m)
+                linv = step_of.chol3_inv(m)
                 flat = [linv[p][q] for p, q in _TRI]
                 for t in range(6):
                     put("linv", (t, j), flat[t])
@@ -444,7 +456,7 @@ def _make_kernel(st, max_iters, mu_min, dtype):
                 s0, lv, ds = get("s0", r), get("lam", r), get(ds_name, r)
                 dl = target_over_s(r) - lv - get("sig", r) * ds
                 put(dl_name, (r,), dl)
-                tau = interior._TAU
+                tau = step_of.tau
                 alpha_p = jnp.minimum(
                     alpha_p, jnp.where(ds < 0, -tau * s0 / jnp.where(ds < 0, ds, -1.0), jnp.inf)
                 )
@@ -462,7 +474,7 @@ def _make_kernel(st, max_iters, mu_min, dtype):
             ok = test()
             mu_now = _fori(0, nrows, reset, zero) / nrows
             _fori(0, h, blocks)
-            use_curvature = warm | (k_lane >= interior._GAUSS_NEWTON_ITERS)
+            use_curvature = warm | (k_lane >= step_of.gauss_newton_iters)
             start = (zero,) * 6 + (true,)
             finite = _fori(0, h, cholesky(use_curvature), start)[6]
             if st.curvature:
@@ -488,7 +500,7 @@ def _make_kernel(st, max_iters, mu_min, dtype):
             mu_aff = _fori(0, nrows, affine_mu, zero) / nrows
             tiny = jnp.finfo(dtype).tiny
             ratio = jnp.minimum(jnp.maximum(mu_aff / jnp.maximum(mu_now, tiny), 0.0), 1.0)
-            mu = jnp.maximum(ratio**3 * mu_now, mu_min)
+            mu = jnp.maximum(ratio**3 * mu_now, step_of.mu_min)
             alpha_p, alpha_d = direction(True, mu)
 
             def rows_finite(r, fin):
@@ -566,18 +578,18 @@ def _make_kernel(st, max_iters, mu_min, dtype):
     return kernel
 
 
-def iterate(st, max_iters, ch, y, s, lam, limit, mu_min, interpret=False):
+def iterate(st, max_iters, step_of, ch, y, s, lam, limit, interpret=False):
     """`problem.iterate` of the interior point's step from the start (y, s, lam), fused.
 
     Args:
       st: the kernel's static settings (`interior._Static`); the approximate distance.
       max_iters: the static iteration budget.
+      step_of: the interior point's step settings (`Step`).
       ch: the chain (`interior._Chain`), lanes trailing (*L), L = () for one chunk.
       y: (3, H, *L) the start, action units; s, lam: the rows' slacks and multipliers (a
         tuple: the chain's rows (Hc, K, *L), then, with bounds, the hi and lo rows
         (3, H, *L)).
       limit: (*L) int, each lane's iteration bound (at most max_iters).
-      mu_min: the centring floor (a Python float).
       interpret: run the kernel in Pallas's interpreter (any backend; for tests).
     Returns:
       y (3, H, *L), the chain rows' slacks and multipliers (Hc, K, *L), and the iteration
@@ -616,7 +628,7 @@ def iterate(st, max_iters, ch, y, s, lam, limit, mu_min, interpret=False):
     outs, scratch = _output_rows(st), _scratch_rows(st)
     spec = functools.partial(pl.BlockSpec, index_map=lambda i: (0, i))
     out, iterations, _ = pl.pallas_call(
-        _make_kernel(st, max_iters, mu_min, dtype),
+        _make_kernel(st, max_iters, step_of, dtype),
         out_shape=(
             jax.ShapeDtypeStruct((outs.rows, padded), dtype),
             jax.ShapeDtypeStruct((1, padded), jnp.int32),
