@@ -21,7 +21,7 @@ timeout "$(cap 230)" python3 benchmarks/sampler_throughput.py --batch-sizes 1 81
   --methods none trajectory --fields mlp_4x512 --interior-kernel pallas --tag gpu_pallas \
   --out "$out" 2>&1 | grep -v "^\s*$" | tail -8
 echo "sampler exit ${PIPESTATUS[0]} at $(($(date +%s) - t0)) s"
-timeout "$(cap 200)" python3 benchmarks/solver_vs_slsqp.py --methods interior-pallas \
+timeout "$(cap 300)" python3 benchmarks/solver_vs_slsqp.py --methods interior-pallas \
   --dtypes float32 --settings paper --batch-sizes 1 1024 8192 --instances 1000 \
   --out "$out/solver_vs_slsqp_gpu_pallas" 2>&1 | grep "^|" | tail -6
 echo "solver table exit ${PIPESTATUS[0]} at $(($(date +%s) - t0)) s"
