@@ -96,11 +96,11 @@ class Interior:
       kernel: where the iterations run. "xla" (and "auto", the default): the lane-layout
         kernel of this module, a `while_loop` of XLA operations; "pallas": the same
         iterations fused into one Triton kernel per solve (`jaxsafe.solvers.interior_fused`;
-        the approximate distance only), 2x faster at batch 1 on an H100 and 1.2x at batch
-        8192 in the guided sampler; on a CPU it runs through Pallas's interpreter, which
-        is slow and meant for tests. "auto" picks "xla" until the fused kernel's answers
-        have been checked against the XLA kernel's on a GPU (docs/solvers.md). Unrolled
-        differentiation always runs the XLA kernel.
+        the approximate distance only; faster in the guided sampler on a GPU:
+        docs/sampler.md); on a CPU it runs through Pallas's interpreter, which is slow and
+        meant for tests. "auto" picks "xla" until the fused kernel's answers have been
+        checked against the XLA kernel's on a GPU (docs/solvers.md). Unrolled
+        differentiation, and the fallbacks' Gauss-Newton solve, run the XLA kernel.
     """
 
     name: ClassVar[str] = "interior"
