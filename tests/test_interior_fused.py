@@ -39,15 +39,14 @@ def _random_problems(n, seed, dtype):
     return tuple(map(as_array, (actions, p0, centers, radii, gamma, d_safe)))
 
 
-def _solver(kernel, mode, action_bound, args):
-    """`correct` by the interior point alone, vmapped, compiled for `args`. The fused
-    kernel's interpreted program (thousands of operations on 32-lane vectors) compiles at
-    XLA's lowest backend optimisation level, in half the time; that changes its speed, not
-    its arithmetic."""
+def _solver(kernel, mode, action_bound, args, warm=False):
+    """`correct` by the interior point alone, vmapped, compiled for `args`; with `warm`,
+    two more arguments: a previous `Correction` to start from and a traced iteration
+    budget per chunk."""
     predictor = jaxsafe.SingleIntegrator()
     method = interior.Interior(kernel=kernel)
 
-    def one(a, p, c, r, gamma, d_safe):
+    def one(a, p, c, r, gamma, d_safe, init=None, budget=None):
         config = jaxsafe.SafetyConfig(gamma=gamma, d_safe=d_safe)
         return jaxsafe.correct(
             a,
@@ -59,10 +58,12 @@ def _solver(kernel, mode, action_bound, args):
             mode=mode,
             action_bound=action_bound,
             polish=False,
+            init=init,
+            max_iters=budget,
         )
 
-    options = {"xla_backend_optimization_level": 0} if kernel == "pallas" else None
-    return jax.jit(jax.vmap(one)).lower(*args).compile(compiler_options=options)
+    del warm  # the arguments' count says it
+    return jax.jit(jax.vmap(one)).lower(*args).compile()
 
 
 def _agree(fused, xla):
@@ -103,6 +104,26 @@ def test_fused_kernel_single_step_without_bounds(x64):
         _solver("pallas", "single_step", None, args)(*args),
         _solver("xla", "single_step", None, args)(*args),
     )
+
+
+def test_fused_kernel_warm_started_under_a_traced_budget(x64):
+    # The sampler's use: each Euler step's correction starts from the previous step's
+    # answer and multipliers (warm lanes take curvature steps from the first iteration)
+    # under a traced budget, here drawn per chunk (2-12), so some lanes stop at it.
+    args = _random_problems(48, 13, jnp.float64)
+    first = _solver("xla", "trajectory", 1.5, args)(*args)
+    a, p, c, r, gamma, d_safe = args
+    budget = jnp.asarray(np.random.default_rng(1).integers(2, 13, 48), jnp.int32)
+    nearby = (a + 0.3, p, c, r, jnp.clip(gamma - 0.05, 0.2, 1.0), d_safe, first, budget)
+    xla = _solver("xla", "trajectory", 1.5, nearby, warm=True)(*nearby)
+    fused = _solver("pallas", "trajectory", 1.5, nearby, warm=True)(*nearby)
+    statuses = np.asarray(xla.status)
+    assert (statuses == jaxsafe.Status.SUCCESS).sum() >= 24
+    assert (np.asarray(xla.iterations) >= 1).sum() >= 24  # the start was not the answer
+    assert (statuses == jaxsafe.Status.MAX_ITERS).sum() >= 1  # a budget ran out
+    np.testing.assert_array_equal(np.asarray(fused.status), statuses)
+    assert np.abs(np.asarray(fused.iterations) - np.asarray(xla.iterations)).max() <= 1
+    np.testing.assert_allclose(fused.delta, xla.delta, atol=1e-6, rtol=0)
 
 
 def test_pallas_kernel_needs_the_approximate_distance():
