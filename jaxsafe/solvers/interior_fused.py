@@ -605,8 +605,8 @@ def iterate(st, max_iters, step_of, ch, y, s, lam, limit, interpret=False):
         "feas_tol": ch.feas_tol, "lo": ch.lo, "hi": ch.hi, "y": y,
     }  # fmt: skip
 
-    def rows(x, shape):
-        x = jnp.broadcast_to(jnp.asarray(x, dtype), shape + lanes)
+    def rows(x, shape, as_type=dtype):
+        x = jnp.broadcast_to(jnp.asarray(x).astype(as_type), shape + lanes)
         x = x.reshape((math.prod(shape), num))
         return jnp.concatenate([x, jnp.repeat(x[:, :1], padded - num, axis=1)], axis=1)
 
@@ -619,12 +619,7 @@ def iterate(st, max_iters, step_of, ch, y, s, lam, limit, interpret=False):
         else:
             packed.append(rows(fields[name], shape))
     packed = jnp.concatenate(packed)
-    ints = jnp.concatenate(
-        [
-            _int_rows(limit, lanes, num, padded),
-            _int_rows(ch.warm, lanes, num, padded),
-        ]
-    )
+    ints = jnp.concatenate([rows(limit, (), jnp.int32), rows(ch.warm, (), jnp.int32)])
     outs, scratch = _output_rows(st), _scratch_rows(st)
     spec = functools.partial(pl.BlockSpec, index_map=lambda i: (0, i))
     out, iterations, _ = pl.pallas_call(
@@ -653,9 +648,3 @@ def iterate(st, max_iters, step_of, ch, y, s, lam, limit, interpret=False):
         unpack("lam_cbf", (hck,)).reshape((st.hc, st.k) + lanes),
         iterations[0, :num].reshape(lanes),
     )
-
-
-def _int_rows(x, lanes, num, padded):
-    """(1, padded) int32 of a per-lane array, the padding copies of lane 0."""
-    x = jnp.broadcast_to(x, lanes).astype(jnp.int32).reshape((1, num))
-    return jnp.concatenate([x, jnp.repeat(x[:, :1], padded - num, axis=1)], axis=1)
