@@ -141,11 +141,13 @@ def main(argv=None) -> None:
         choices=["auto", "xla", "pallas"],
         default="auto",
         help="jaxsafe.solvers.Interior(kernel=...) of the corrections (default: auto, the "
-        "fused Pallas kernel on GPUs); implies the interior point",
+        "solver's own choice); xla or pallas implies the interior point",
     )
     parser.add_argument("--tag", default=None, help="results name suffix (default: backend)")
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args(argv)
+    if args.interior_kernel != "auto" and args.solver is not None:
+        parser.error("--interior-kernel xla/pallas picks the interior point; drop --solver")
     guide = args.guide_iters
     guide = None if guide == "none" else guide if guide == "auto" else int(guide)
 

@@ -163,6 +163,11 @@ class _Static(NamedTuple):
     distance: str
     unrolled: bool
 
+    @property
+    def num_rows(self) -> int:
+        """The rows: the chain's Hc K, then with bounds the 3 H hi and 3 H lo rows."""
+        return self.hc * self.k + (6 * self.h if self.has_bound else 0)
+
 
 class _Chain(NamedTuple):
     """Everything fixed over the iterations, lanes trailing."""
@@ -632,7 +637,7 @@ def _solve_lanes(
     ch = _Chain(
         pbar, c, cbar, wp, wn, lo, hi, centers, radii, semi_axes, d_safe, tol, feas_tol, warm
     )
-    num_rows = st.hc * st.k + (6 * st.h if st.has_bound else 0)
+    num_rows = st.num_rows
     # The floor trades the inactive rows' multipliers (about mu / s, dropped at the end, so
     # they bound the stationarity error) against the active rows' lam / s (about lam^2 / mu,
     # the Newton matrix's conditioning). float32, paper setting: 1e-6 left 3 % of the

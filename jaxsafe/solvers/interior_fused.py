@@ -82,12 +82,8 @@ class _Rows:
         return self.offset[name] + flat
 
 
-def _num_rows(st):
-    return st.hc * st.k + (6 * st.h if st.has_bound else 0)
-
-
 def _input_rows(st):
-    h, k, r = st.h, st.k, _num_rows(st)
+    h, k, r = st.h, st.k, st.num_rows
     bounds = [("lo", (3, h)), ("hi", (3, h))] if st.has_bound else []
     return _Rows(
         [
@@ -110,7 +106,7 @@ def _input_rows(st):
 
 
 def _scratch_rows(st):
-    h, k, r = st.h, st.k, _num_rows(st)
+    h, k, r = st.h, st.k, st.num_rows
     per_row = ["s", "lam", "g", "s0", "sig", "rp", "v", "ds", "dl", "dsa", "dla"]
     per_point = ["y", "gf", "rhs", "z", "dy"]
     return _Rows(
@@ -133,7 +129,7 @@ def _make_kernel(st, max_iters, step_of, dtype):
     """The Triton kernel body for the static settings `st` (`interior._Static`)."""
     h, k, hc = st.h, st.k, st.hc
     ncbf = hc * k
-    nrows = _num_rows(st)
+    nrows = st.num_rows
     ins, scr, outs = _input_rows(st), _scratch_rows(st), _output_rows(st)
     f32 = dtype == jnp.float32
 
@@ -177,13 +173,13 @@ def _make_kernel(st, max_iters, step_of, dtype):
             """The CBF transition j + 1, clamped (masked where j + 1 >= Hc)."""
             return jnp.minimum(j + 1, hc - 1)
 
-        def adjoint(name, j):
-            """w_now v[j] + w_prev v[j+1] over the chain rows of `name` at point j (zero
-            past Hc): the coefficients of a[:, j+1] in J^T v."""
+        def adjoint(row, j):
+            """w_now v[j] + w_prev v[j+1] over the chain rows, v[r] = row(r), at point j
+            (zero past Hc): the coefficients of a[:, j+1] in J^T v."""
             jc = jnp.minimum(j, hc - 1)
             return [
-                jnp.where(j < hc, wn * get(name, row_cbf(jc, q)), 0.0)
-                + jnp.where(j + 1 < hc, wp * get(name, row_cbf(chain_next(j), q)), 0.0)
+                jnp.where(j < hc, wn * row(row_cbf(jc, q)), 0.0)
+                + jnp.where(j + 1 < hc, wp * row(row_cbf(chain_next(j), q)), 0.0)
                 for q in range(k)
             ]
 
@@ -243,12 +239,7 @@ def _make_kernel(st, max_iters, step_of, dtype):
                 # J_delta^T lam_c: the reverse cumulative sum of J_y^T lam_c over points.
                 j = h - 1 - t
                 totals, stat, biggest = list(carry[:3]), carry[3], carry[4]
-                jc = jnp.minimum(j, hc - 1)
-                w = [
-                    jnp.where(j < hc, wn * lam_c(row_cbf(jc, q)), 0.0)
-                    + jnp.where(j + 1 < hc, wp * lam_c(row_cbf(chain_next(j), q)), 0.0)
-                    for q in range(k)
-                ]
+                w = adjoint(lam_c, j)
                 for i in range(3):
                     totals[i] = totals[i] + _total([w[q] * get("a", i, j + 1, q) for q in range(k)])
                     target = totals[i]
@@ -319,7 +310,7 @@ def _make_kernel(st, max_iters, step_of, dtype):
                 for m in range(3):
                     put("sub", (3 * p + m, j), sub[(p, m)])
             if st.curvature:
-                w = adjoint("lam", j)
+                w = adjoint(functools.partial(get, "lam"), j)
                 for t in range(6):
                     put("curv", (t, j), _total([w[q] * get("cv", t, j + 1, q) for q in range(k)]))
             return carry
@@ -415,7 +406,7 @@ def _make_kernel(st, max_iters, step_of, dtype):
             _fori(0, nrows, rows_v)
 
             def rhs(j, carry):
-                w = adjoint("v", j)
+                w = adjoint(functools.partial(get, "v"), j)
                 jn = jnp.minimum(j + 1, h - 1)
                 for i in range(3):
                     val = _total([w[q] * get("a", i, j + 1, q) for q in range(k)])
