@@ -2,14 +2,15 @@
 
 On a GPU the lane-layout kernel of `jaxsafe.solvers.interior` is a `while_loop` whose
 every iteration is dozens of small XLA kernels and a device-to-host copy of the loop's
-predicate, so an iteration costs its launches whatever the batch (about 0.1 ms on an H100,
-docs/solvers.md). Here the whole loop runs inside one Triton program per block of `BLOCK`
-lanes, each lane a thread: every per-lane quantity is a (BLOCK,) vector, and the lane
+predicate, so an iteration costs its launches whatever the batch (docs/solvers.md). Here
+the whole loop runs inside one Triton program per block of `BLOCK` lanes, each lane a
+thread: every per-lane quantity is a (BLOCK,) vector, and the lane
 layout's arrays are rows of a per-program scratch block in the card's memory (Triton's
 register blocks need power-of-two shapes, which (3, H, K) are not, and have no slices or
 shifts). Loops over the H points are `fori_loop`s over those rows, loops over the three
-components and the K obstacles are unrolled; a fully unrolled kernel (every point's
-arithmetic written out) did not finish compiling in 520 s on an H100.
+components and the K obstacles are unrolled: Triton compiled a fully unrolled kernel
+(every point's arithmetic written out) for longer than any user would wait
+(docs/solvers.md, "Fused kernel").
 
 The iterate is the lane-layout kernel's, term by term: its start (computed there, in XLA),
 its step (derivatives, slack reset, Newton blocks, block Cholesky with the Gauss-Newton
