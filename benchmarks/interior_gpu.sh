@@ -24,22 +24,26 @@ sampler() {
   timeout "$(cap 230)" python3 benchmarks/sampler_throughput.py --batch-sizes 1 8192 \
     --methods none trajectory --fields mlp_4x512 --interior-kernel pallas --tag gpu_pallas \
     --out "$out" 2>&1 | grep -v "^\s*$" | tail -8
+  return "${PIPESTATUS[0]}"
 }
 table() {
   timeout "$(cap 300)" python3 benchmarks/solver_vs_slsqp.py --methods interior-pallas \
     --dtypes float32 --settings paper --batch-sizes 1 1024 8192 --instances 1000 \
     --out "$out/solver_vs_slsqp_gpu_pallas" 2>&1 | grep "^|" | tail -6
+  return "${PIPESTATUS[0]}"
 }
 full() {
   timeout "$(cap 400)" python3 benchmarks/sampler_throughput.py --batch-sizes 1 8192 \
     --methods trajectory_full --fields mlp_4x512 --interior-kernel pallas \
     --tag gpu_pallas_full --out "$out" 2>&1 | grep -v "^\s*$" | tail -5
+  return "${PIPESTATUS[0]}"
 }
 kernels() {
   timeout "$(cap 300)" python3 benchmarks/solver_vs_slsqp.py \
     --methods interior-pallas interior-xla --dtypes float32 --settings paper \
     --batch-sizes 8192 --instances 1000 --rounds 3 \
     --out "$out/solver_vs_slsqp_gpu_kernels" 2>&1 | grep "^|" | tail -6
+  return "${PIPESTATUS[0]}"
 }
 scaling() {
   timeout "$(cap 200)" python3 benchmarks/interior_kernels.py --kernels pallas \
@@ -48,6 +52,7 @@ scaling() {
   timeout "$(cap 150)" python3 benchmarks/interior_kernels.py --kernels pallas xla \
     --fallbacks on --batch-sizes 8192 --out "$out/interior_kernels_gpu_fallbacks" \
     2>&1 | grep "^|" | tail -3
+  return "${PIPESTATUS[0]}"
 }
 for step in ${STEPS:-sampler table full}; do
   if [ "$(left)" -lt 60 ]; then
@@ -55,6 +60,6 @@ for step in ${STEPS:-sampler table full}; do
     continue
   fi
   "$step"
-  echo "$step exit ${PIPESTATUS[0]} at $(($(date +%s) - t0)) s"
+  echo "$step exit $? at $(($(date +%s) - t0)) s"
 done
 ls -l "$out"
