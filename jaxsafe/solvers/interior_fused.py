@@ -45,6 +45,11 @@ __all__ = ["BLOCK", "Step", "iterate"]
 # Lanes per Triton program: one warp, a lane per thread.
 BLOCK = 32
 _NUM_WARPS = 1
+# The rows' sweeps (slack reset, step lengths, updates, the KKT test's row terms) work on
+# tiles of this many rows by BLOCK lanes, so that a sweep is a few wide loads and stores
+# instead of one round trip to the card's memory per row; each per-row array is padded to
+# a whole number of tiles (`_padded_rows`), the padding masked out of every reduction.
+ROW_TILE = 32
 # The lower triangle of a symmetric 3x3 block, row by row.
 _TRI = ((0, 0), (1, 0), (1, 1), (2, 0), (2, 1), (2, 2))
 _T = {pm: t for t, pm in enumerate(_TRI)}
@@ -83,8 +88,13 @@ class _Rows:
         return self.offset[name] + flat
 
 
+def _padded_rows(st):
+    """The per-row arrays' length: the R rows rounded up to whole ROW_TILE tiles."""
+    return -(-st.num_rows // ROW_TILE) * ROW_TILE
+
+
 def _input_rows(st):
-    h, k, r = st.h, st.k, st.num_rows
+    h, k, r = st.h, st.k, _padded_rows(st)
     bounds = [("lo", (3, h)), ("hi", (3, h))] if st.has_bound else []
     return _Rows(
         [
@@ -107,7 +117,7 @@ def _input_rows(st):
 
 
 def _scratch_rows(st):
-    h, k, r = st.h, st.k, st.num_rows
+    h, k, r = st.h, st.k, _padded_rows(st)
     per_row = ["s", "lam", "g", "s0", "sig", "rp", "v", "ds", "dl", "dsa", "dla"]
     per_point = ["y", "gf", "rhs", "z", "dy"]
     return _Rows(
@@ -131,6 +141,7 @@ def _make_kernel(st, max_iters, step_of, dtype):
     h, k, hc = st.h, st.k, st.hc
     ncbf = hc * k
     nrows = st.num_rows
+    num_tiles = _padded_rows(st) // ROW_TILE
     ins, scr, outs = _input_rows(st), _scratch_rows(st), _output_rows(st)
     f32 = dtype == jnp.float32
 
@@ -152,6 +163,25 @@ def _make_kernel(st, max_iters, step_of, dtype):
 
         def put(name, idx, value):
             s_ref[scr.index(name, *idx), :] = value
+
+        def tile(c):
+            """The rows of tile c, (ROW_TILE, BLOCK) ints."""
+            rows = c * ROW_TILE + jnp.arange(ROW_TILE, dtype=jnp.int32)
+            return jnp.broadcast_to(rows[:, None], (ROW_TILE, BLOCK))
+
+        def tget(name, c):
+            return s_ref[pl.ds(scr.offset[name] + c * ROW_TILE, ROW_TILE), :]
+
+        def tput(name, c, value):
+            s_ref[pl.ds(scr.offset[name] + c * ROW_TILE, ROW_TILE), :] = value
+
+        def over_rows(body, init=0):
+            """body(c, carry) over the per-row arrays' tiles."""
+            return _fori(0, num_tiles, body, init)
+
+        def lanes(v):
+            """A per-lane (BLOCK,) vector as a row of a tile."""
+            return v[None, :]
 
         limit = jnp.minimum(n_ref[0, :], max_iters)
         warm = n_ref[1, :] > 0
@@ -253,30 +283,34 @@ def _make_kernel(st, max_iters, step_of, dtype):
 
             _, _, _, stat, biggest = _fori(0, h, back, (zero,) * 5)
 
-            def chain_rows(r, carry):
+            def rows(c, carry):
                 viol, comp = carry
-                gv = get("g", r)
-                viol = jnp.maximum(viol, -gv * cbar)
-                comp = jnp.maximum(comp, jnp.abs((lam_c(r) / cbar) * (gv * cbar)))
-                return viol, comp
+                row, gv, lv, sv = tile(c), tget("g", c), tget("lam", c), tget("s", c)
+                cb = lanes(cbar)
+                chain = row < ncbf
+                excess = jnp.where(row < nrows, jnp.where(chain, -gv * cb, -gv), -jnp.inf)
+                lc = jnp.where(lv > sv, lv, 0.0)
+                slack = jnp.where(chain, jnp.abs((lc / cb) * (gv * cb)), 0.0)
+                return (
+                    jnp.maximum(viol, jnp.max(excess, axis=0)),
+                    jnp.maximum(comp, jnp.max(slack, axis=0)),
+                )
 
-            viol, comp = _fori(0, ncbf, chain_rows, (zero, zero))
-            if st.has_bound:
-                viol = _fori(ncbf, nrows, lambda r, v: jnp.maximum(v, -get("g", r)), viol)
+            viol, comp = over_rows(rows, (zero, zero))
             size = 1.0 + biggest
             res = jnp.maximum(stat / size, comp / (size * size))
             return (viol <= feas_tol) & (res <= tol)
 
-        def reset(r, total):
+        def reset(c, total):
             """Slack reset, the barrier weights sigma, r_p = g - s; sums s * lam."""
-            sv, gv, lv = get("s", r), get("g", r), get("lam", r)
+            row, sv, gv, lv = tile(c), tget("s", c), tget("g", c), tget("lam", c)
             s0 = jnp.maximum(sv, gv)
             if f32:
-                s0 = jnp.where(r < ncbf, jnp.maximum(s0, lv / step_of.sigma_max_f32), s0)
-            put("s0", (r,), s0)
-            put("sig", (r,), lv / s0)
-            put("rp", (r,), gv - s0)
-            return total + s0 * lv
+                s0 = jnp.where(row < ncbf, jnp.maximum(s0, lv / step_of.sigma_max_f32), s0)
+            tput("s0", c, s0)
+            tput("sig", c, lv / s0)
+            tput("rp", c, gv - s0)
+            return total + jnp.sum(jnp.where(row < nrows, s0 * lv, 0.0), axis=0)
 
         def blocks(j, carry):
             """Block row j of T + J^T diag(sigma) J and of the curvature sum_k w_jk curv_jk."""
@@ -395,16 +429,16 @@ def _make_kernel(st, max_iters, step_of, dtype):
             step lengths (primal, dual)."""
             ds_name, dl_name = ("ds", "dl") if corrector else ("dsa", "dla")
 
-            def target_over_s(r):
+            def target_over_s(c):
                 if not corrector:
                     return 0.0
-                return (mu - get("dsa", r) * get("dla", r)) / get("s0", r)
+                return (lanes(mu) - tget("dsa", c) * tget("dla", c)) / tget("s0", c)
 
-            def rows_v(r, carry):
-                put("v", (r,), target_over_s(r) - get("sig", r) * get("rp", r))
+            def rows_v(c, carry):
+                tput("v", c, target_over_s(c) - tget("sig", c) * tget("rp", c))
                 return carry
 
-            _fori(0, nrows, rows_v)
+            over_rows(rows_v)
 
             def rhs(j, carry):
                 w = adjoint(functools.partial(get, "v"), j)
@@ -443,28 +477,31 @@ def _make_kernel(st, max_iters, step_of, dtype):
 
                 _fori(0, h, box_ds)
 
-            def rows_dl(r, carry):
+            def rows_dl(c, carry):
                 alpha_p, alpha_d = carry
-                s0, lv, ds = get("s0", r), get("lam", r), get(ds_name, r)
-                dl = target_over_s(r) - lv - get("sig", r) * ds
-                put(dl_name, (r,), dl)
-                tau = step_of.tau
-                alpha_p = jnp.minimum(
-                    alpha_p, jnp.where(ds < 0, -tau * s0 / jnp.where(ds < 0, ds, -1.0), jnp.inf)
-                )
-                alpha_d = jnp.minimum(
-                    alpha_d, jnp.where(dl < 0, -tau * lv / jnp.where(dl < 0, dl, -1.0), jnp.inf)
-                )
-                return alpha_p, alpha_d
+                valid = tile(c) < nrows
+                s0, lv, ds = tget("s0", c), tget("lam", c), tget(ds_name, c)
+                dl = target_over_s(c) - lv - tget("sig", c) * ds
+                tput(dl_name, c, dl)
 
-            return _fori(0, nrows, rows_dl, (zero + 1.0, zero + 1.0))
+                def longest(x, dx):
+                    down = valid & (dx < 0)
+                    ratio = -step_of.tau * x / jnp.where(down, dx, -1.0)
+                    return jnp.min(jnp.where(down, ratio, jnp.inf), axis=0)
+
+                return (
+                    jnp.minimum(alpha_p, longest(s0, ds)),
+                    jnp.minimum(alpha_d, longest(lv, dl)),
+                )
+
+            return over_rows(rows_dl, (zero + 1.0, zero + 1.0))
 
         def step(k_lane):
             """Measures the state and writes the next iterate's direction; returns the
             test at the state, the step lengths and whether the step is finite."""
             derivatives()
             ok = test()
-            mu_now = _fori(0, nrows, reset, zero) / nrows
+            mu_now = over_rows(reset, zero) / nrows
             _fori(0, h, blocks)
             use_curvature = warm | (k_lane >= step_of.gauss_newton_iters)
             start = (zero,) * 6 + (true,)
@@ -485,27 +522,29 @@ def _make_kernel(st, max_iters, step_of, dtype):
             _fori(0, h, grad_f)
             ap, ad = direction(False, None)
 
-            def affine_mu(r, total):
-                s_a = get("s0", r) + ap * get("dsa", r)
-                return total + s_a * (get("lam", r) + ad * get("dla", r))
+            def affine_mu(c, total):
+                s_a = tget("s0", c) + lanes(ap) * tget("dsa", c)
+                prod = s_a * (tget("lam", c) + lanes(ad) * tget("dla", c))
+                return total + jnp.sum(jnp.where(tile(c) < nrows, prod, 0.0), axis=0)
 
-            mu_aff = _fori(0, nrows, affine_mu, zero) / nrows
+            mu_aff = over_rows(affine_mu, zero) / nrows
             tiny = jnp.finfo(dtype).tiny
             ratio = jnp.minimum(jnp.maximum(mu_aff / jnp.maximum(mu_now, tiny), 0.0), 1.0)
             mu = jnp.maximum(ratio**3 * mu_now, step_of.mu_min)
             alpha_p, alpha_d = direction(True, mu)
 
-            def rows_finite(r, fin):
-                s_new = get("s0", r) + alpha_p * get("ds", r)
-                l_new = get("lam", r) + alpha_d * get("dl", r)
-                return fin & jnp.isfinite(s_new) & jnp.isfinite(l_new)
+            def rows_finite(c, fin):
+                s_new = tget("s0", c) + lanes(alpha_p) * tget("ds", c)
+                l_new = tget("lam", c) + lanes(alpha_d) * tget("dl", c)
+                ok = (tile(c) >= nrows) | (jnp.isfinite(s_new) & jnp.isfinite(l_new))
+                return fin & (jnp.min(jnp.where(ok, 1, 0), axis=0) > 0)
 
             def points_finite(j, fin):
                 for i in range(3):
                     fin = fin & jnp.isfinite(get("y", i, j) + alpha_p * get("dy", i, j))
                 return fin
 
-            fin = _fori(0, h, points_finite, _fori(0, nrows, rows_finite, true))
+            fin = _fori(0, h, points_finite, over_rows(rows_finite, true))
             return ok, alpha_p, alpha_d, fin
 
         def live(carry):
@@ -520,11 +559,13 @@ def _make_kernel(st, max_iters, step_of, dtype):
             moved = running & ~ok
             write = moved & fin
 
-            def rows_update(r, c_):
-                put("s", (r,), jnp.where(write, get("s0", r) + alpha_p * get("ds", r), get("s", r)))
-                lam_new = get("lam", r) + alpha_d * get("dl", r)
-                put("lam", (r,), jnp.where(write, lam_new, get("lam", r)))
-                return c_
+            def rows_update(c, carry):
+                w = lanes(write)
+                s_new = tget("s0", c) + lanes(alpha_p) * tget("ds", c)
+                tput("s", c, jnp.where(w, s_new, tget("s", c)))
+                lam_new = tget("lam", c) + lanes(alpha_d) * tget("dl", c)
+                tput("lam", c, jnp.where(w, lam_new, tget("lam", c)))
+                return carry
 
             def points_update(j, c_):
                 for i in range(3):
@@ -532,7 +573,7 @@ def _make_kernel(st, max_iters, step_of, dtype):
                     put("y", (i, j), jnp.where(write, y_new, get("y", i, j)))
                 return c_
 
-            _fori(0, nrows, rows_update)
+            over_rows(rows_update)
             _fori(0, h, points_update)
             return (
                 jnp.where(passed, k_lane, iterations),
@@ -540,12 +581,12 @@ def _make_kernel(st, max_iters, step_of, dtype):
                 jnp.where(moved, k_lane + 1, k_lane),
             )
 
-        def copy_in(r, c_):
-            s_ref[scr.index("s", r), :] = x_ref[ins.index("s", r), :]
-            s_ref[scr.index("lam", r), :] = x_ref[ins.index("lam", r), :]
-            return c_
+        def copy_in(c, carry):
+            for name in ("s", "lam"):
+                tput(name, c, x_ref[pl.ds(ins.offset[name] + c * ROW_TILE, ROW_TILE), :])
+            return carry
 
-        _fori(0, nrows, copy_in)
+        over_rows(copy_in)
         for i in range(3):
             for j in range(h):
                 put("y", (i, j), xin("y", i, j))
@@ -606,8 +647,10 @@ def iterate(st, max_iters, step_of, ch, y, s, lam, limit, interpret=False):
     packed = []
     for name, shape in ins.shape.items():
         if name in ("s", "lam"):
-            parts = s if name == "s" else lam
-            packed.append(jnp.concatenate([rows(p, p.shape[: p.ndim - len(lanes)]) for p in parts]))
+            # The padding rows: slack 1, multiplier 0 (masked out of every sweep anyway).
+            parts = [rows(p, p.shape[: p.ndim - len(lanes)]) for p in (s if name == "s" else lam)]
+            fill = jnp.full((shape[0] - st.num_rows, padded), 1.0 if name == "s" else 0.0, dtype)
+            packed.append(jnp.concatenate([*parts, fill]))
         else:
             packed.append(rows(fields[name], shape))
     packed = jnp.concatenate(packed)
