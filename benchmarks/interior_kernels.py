@@ -8,6 +8,10 @@ as the fused one takes as long as its slowest lane, so the time per iteration of
 largest count is the number to compare across batch sizes: flat while the card has room,
 rising once the lanes' working sets no longer fit its caches.
 
+--fused-shapes sweeps the fused kernel's tile settings (`interior_fused.ROW_TILE` rows per
+tile of the row sweeps, `interior_fused.NUM_WARPS` warps per program), e.g. 32x1 32x4: each
+shape is set on the module before its configurations are traced.
+
 Run from the repository root (a GPU for the fused kernel; on a CPU it runs in Pallas's
 interpreter, for a check of the script only):
   python benchmarks/interior_kernels.py --kernels pallas xla --batch-sizes 256 2048 8192
@@ -119,14 +123,16 @@ def _markdown(rows, device):
     lines = [
         f"# The interior point's kernels by batch size ({device})",
         "",
-        "| kernel | fallbacks | batch | ms / batch | chunks/s | iterations mean / p99 / max "
-        "| us per iteration of the slowest lane | first call s | statuses |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| kernel | rows x warps | fallbacks | batch | ms / batch | chunks/s "
+        "| iterations mean / p99 / max | us per iteration of the slowest lane | first call s "
+        "| statuses |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in rows:
         st = ", ".join(f"{k} {v}" for k, v in r["statuses"].items() if v)
         lines.append(
-            f"| {r['kernel']} | {'on' if r['fallbacks'] else 'off'} | {r['batch']} "
+            f"| {r['kernel']} | {r.get('fused_shape', '-')} "
+            f"| {'on' if r['fallbacks'] else 'off'} | {r['batch']} "
             f"| {r['ms_per_batch']:.2f} | {r['chunks_per_s']:,.0f} "
             f"| {r['iters_mean']:.1f} / {r['iters_p99']:.0f} / {r['iters_max']} "
             f"| {r['us_per_max_iteration']:.1f} | {r['first_call_s']} | {st} |"
@@ -147,6 +153,12 @@ def main(argv=None):
         choices=["off", "on"],
         help="time with the fallbacks off (the kernel's own iterations), on (the default), or both",
     )
+    parser.add_argument(
+        "--fused-shapes",
+        nargs="+",
+        default=None,
+        help="ROWSxWARPS settings of the fused kernel to sweep (default: the module's)",
+    )
     parser.add_argument("--setting", default="paper", choices=list(SETTINGS))
     parser.add_argument("--instances", type=int, default=1000)
     parser.add_argument("--seed", type=int, default=0)
@@ -163,8 +175,19 @@ def main(argv=None):
     here = os.path.dirname(os.path.abspath(__file__))
     stem = args.out or os.path.join(here, "results", f"interior_kernels_{backend}")
     instances = make_instances(args.instances, args.setting, args.seed)
+    from jaxsafe.solvers import interior_fused
+
+    default_shape = f"{interior_fused.ROW_TILE}x{interior_fused.NUM_WARPS}"
+    runs = [
+        (kernel, shape)
+        for kernel in args.kernels
+        for shape in (args.fused_shapes or [default_shape] if kernel == "pallas" else [None])
+    ]
     rows = []
-    for kernel in args.kernels:
+    for kernel, shape in runs:
+        if shape:
+            tile, warps = (int(x) for x in shape.split("x"))
+            interior_fused.ROW_TILE, interior_fused.NUM_WARPS = tile, warps
         for fallbacks in args.fallbacks:
             for batch in args.batch_sizes:
                 row = _row(
@@ -176,6 +199,7 @@ def main(argv=None):
                     args.min_time,
                     args.rounds,
                 )
+                row["fused_shape"] = shape or "-"
                 rows.append(row)
                 print(_markdown(rows[-1:], device).splitlines()[-1], flush=True)
                 write_results(

@@ -44,7 +44,7 @@ __all__ = ["BLOCK", "Step", "iterate"]
 
 # Lanes per Triton program: one warp, a lane per thread.
 BLOCK = 32
-_NUM_WARPS = 1
+NUM_WARPS = 1
 # The rows' sweeps (slack reset, step lengths, updates, the KKT test's row terms) work on
 # tiles of this many rows by BLOCK lanes, so that a sweep is a few wide loads and stores
 # instead of one round trip to the card's memory per row; each per-row array is padded to
@@ -668,7 +668,7 @@ def iterate(st, max_iters, step_of, ch, y, s, lam, limit, interpret=False):
         in_specs=[spec((ins.rows, BLOCK)), spec((2, BLOCK))],
         out_specs=[spec((outs.rows, BLOCK)), spec((1, BLOCK)), spec((scratch.rows, BLOCK))],
         interpret=interpret,
-        compiler_params=pltriton.CompilerParams(num_warps=_NUM_WARPS, num_stages=1),
+        compiler_params=pltriton.CompilerParams(num_warps=NUM_WARPS, num_stages=1),
         name="jaxsafe_interior_point",
     )(packed, ints)
     hck = st.hc * st.k
