@@ -150,11 +150,16 @@ def test_pallas_kernel_needs_the_approximate_distance():
 
 
 def test_kernel_choice(monkeypatch):
-    # "auto" is the XLA kernel on every backend (docs/solvers.md says why); "pallas" asks
-    # for the fused kernel, except where derivatives run through the iterations.
+    # "auto" is the fused kernel on GPUs with the approximate distance and the XLA kernel
+    # elsewhere; "pallas" asks for the fused kernel, except where derivatives run through
+    # the iterations.
     st = interior._Static(10, 2, 10, False, True, "approximate", False)
+    exact = st._replace(distance="exact")
+    assert not interior._fused(st, "auto")  # the CPU
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
-    assert not interior._fused(st, "auto")
+    assert interior._fused(st, "auto")
+    assert not interior._fused(exact, "auto")
+    assert not interior._fused(st._replace(unrolled=True), "auto")
     assert not interior._fused(st, "xla")
     assert interior._fused(st, "pallas")
     assert not interior._fused(st._replace(unrolled=True), "pallas")

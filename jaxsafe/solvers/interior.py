@@ -93,14 +93,13 @@ class Interior:
         one at a time, at many times the cost (docs/solvers.md).
       curvature: keep the Lagrangian curvature in the Newton matrix where it stays
         positive definite (True), or take Gauss-Newton steps throughout (False).
-      kernel: where the iterations run. "xla" (and "auto", the default): the lane-layout
-        kernel of this module, a `while_loop` of XLA operations; "pallas": the same
-        iterations fused into one Triton kernel per solve (`jaxsafe.solvers.interior_fused`;
-        the approximate distance only; faster in the guided sampler on a GPU:
-        docs/sampler.md); on a CPU it runs through Pallas's interpreter, which is slow and
-        meant for tests. "auto" picks "xla" until the fused kernel's answers have been
-        checked against the XLA kernel's on a GPU (docs/solvers.md). Unrolled
-        differentiation, and the fallbacks' Gauss-Newton solve, run the XLA kernel.
+      kernel: where the iterations run. "xla": the lane-layout kernel of this module, a
+        `while_loop` of XLA operations; "pallas": the same iterations fused into one
+        Triton kernel per solve (`jaxsafe.solvers.interior_fused`; the approximate distance
+        only); on a CPU it runs through Pallas's interpreter, which is slow and meant for
+        tests. "auto" (the default): "pallas" on GPUs with the approximate distance,
+        "xla" otherwise (docs/solvers.md, "Fused kernel"). Unrolled differentiation runs
+        the XLA kernel whatever is asked.
     """
 
     name: ClassVar[str] = "interior"
@@ -133,6 +132,8 @@ def _mu_min(dtype):
 
 def _fused(st, kernel):
     """Whether the iterations run in the fused Pallas kernel (`Interior.kernel`)."""
+    if kernel == "auto":
+        return jax.default_backend() == "gpu" and st.distance != "exact" and not st.unrolled
     if kernel != "pallas" or st.unrolled:
         return False
     if st.distance == "exact":
