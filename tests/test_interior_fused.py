@@ -126,6 +126,20 @@ def test_fused_kernel_warm_started_under_a_traced_budget(x64):
     np.testing.assert_allclose(fused.delta, xla.delta, atol=1e-6, rtol=0)
 
 
+def test_row_tiles_leave_the_iterates_alone(x64, monkeypatch):
+    # The rows' sweeps on tiles of 16 rows (interior_fused.ROW_TILE, a GPU tuning knob):
+    # the chain and box rows of a trajectory (32 rows: two whole tiles), and single_step's
+    # two rows padded with 14 masked ones. The same iterates as the XLA kernel's.
+    from jaxsafe.solvers import interior_fused
+
+    monkeypatch.setattr(interior_fused, "ROW_TILE", 16)
+    for mode, bound, seed in (("trajectory", 1.5, 17), ("single_step", None, 19)):
+        args = _random_problems(40, seed, jnp.float64)
+        _agree(
+            _solver("pallas", mode, bound, args)(*args), _solver("xla", mode, bound, args)(*args)
+        )
+
+
 def test_pallas_kernel_needs_the_approximate_distance():
     a = jnp.zeros((H, 7)).at[:, 0].set(3.0)
     config = jaxsafe.SafetyConfig(distance="exact")
