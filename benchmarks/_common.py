@@ -173,6 +173,27 @@ def write_results(
     return out / f"{name}.json"
 
 
+def add_fused_shape_argument(parser) -> None:
+    """`--fused-shape ROWSxWARPS`: the fused interior kernel's tuning knobs for a run."""
+    parser.add_argument(
+        "--fused-shape",
+        default=None,
+        help="ROWSxWARPS: jaxsafe.solvers.interior_fused.ROW_TILE and NUM_WARPS for this run "
+        "(default: the module's)",
+    )
+
+
+def set_fused_shape(shape: str | None) -> str:
+    """Sets the fused interior kernel's row tile and warps per program from "ROWSxWARPS"
+    (before anything is traced); returns the shape in force, for the record."""
+    from jaxsafe.solvers import interior_fused
+
+    if shape:
+        tile, warps = (int(x) for x in shape.lower().split("x"))
+        interior_fused.ROW_TILE, interior_fused.NUM_WARPS = tile, warps
+    return f"{interior_fused.ROW_TILE}x{interior_fused.NUM_WARPS}"
+
+
 _T0 = time.perf_counter()
 
 

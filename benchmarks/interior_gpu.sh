@@ -12,6 +12,11 @@
 #   kernels  Both kernels in one solver table at batch 8192: their answers side by side.
 #   scaling  interior_kernels.py: each kernel's time per batch and per iteration by batch
 #            size, fallbacks off, then the fused kernel with them at 8192.
+#   shapes   The fused kernel's row tile and warps (1x1: rows one by one, one warp; 32x4)
+#            at 8192 with the fallbacks; the fastest is SHAPE for the steps after it.
+#   guide    The sampler at 8192 with guidance budgets of 8 and 12 iterations (SHAPE).
+#   default  The sampler at batch 1 and 8192 (SHAPE), then the solver table of the default
+#            method at 1 and 8192 (SHAPE), as time allows.
 set -u
 out=${1:-build/gpu}
 mkdir -p "$out"
@@ -52,6 +57,34 @@ scaling() {
   timeout "$(cap 150)" python3 benchmarks/interior_kernels.py --kernels pallas xla \
     --fallbacks on --batch-sizes 8192 --out "$out/interior_kernels_gpu_fallbacks" \
     2>&1 | grep "^|" | tail -3
+  return "${PIPESTATUS[0]}"
+}
+SHAPE=${SHAPE:-}
+shape_arg() { [ -n "$SHAPE" ] && echo "--fused-shape $SHAPE"; }
+shapes() {
+  timeout "$(cap 170)" python3 benchmarks/interior_kernels.py --kernels pallas \
+    --fused-shapes 1x1 32x4 --fallbacks on --batch-sizes 8192 \
+    --out "$out/interior_kernels_gpu_shapes" 2>&1 | grep "^|" | tail -3
+  local rc=${PIPESTATUS[0]}
+  SHAPE=$(python3 -c "import json; r = json.load(open('$out/interior_kernels_gpu_shapes.json'))['rows']; print(max(r, key=lambda x: x['chunks_per_s'])['fused_shape'])" 2>/dev/null)
+  echo "fastest shape: ${SHAPE:-none measured}"
+  return "$rc"
+}
+guide() {
+  for g in 8 12; do
+    timeout "$(cap 75)" python3 benchmarks/sampler_throughput.py --batch-sizes 8192 \
+      --methods trajectory --fields mlp_4x512 --guide-iters $g $(shape_arg) \
+      --tag gpu_guide${g}_fused --out "$out" 2>&1 | grep "^| mlp" | tail -2
+  done
+  return "${PIPESTATUS[0]}"
+}
+default() {
+  timeout "$(cap 140)" python3 benchmarks/sampler_throughput.py --batch-sizes 1 8192 \
+    --methods none trajectory --fields mlp_4x512 $(shape_arg) --tag gpu_fused \
+    --out "$out" 2>&1 | grep "^| mlp" | tail -3
+  timeout "$(left)" python3 benchmarks/solver_vs_slsqp.py --methods auto --dtypes float32 \
+    --settings paper --batch-sizes 1 8192 --instances 1000 --rounds 3 $(shape_arg) \
+    --out "$out/solver_vs_slsqp_gpu_fused" 2>&1 | grep "^|" | tail -3
   return "${PIPESTATUS[0]}"
 }
 for step in ${STEPS:-sampler table full}; do

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import RESULTS, write_results  # noqa: E402
+from _common import RESULTS, add_fused_shape_argument, set_fused_shape, write_results  # noqa: E402
 
 import jaxsafe  # noqa: E402
 
@@ -143,9 +143,11 @@ def main(argv=None) -> None:
         help="jaxsafe.solvers.Interior(kernel=...) of the corrections (default: auto, the "
         "solver's own choice); xla or pallas implies the interior point",
     )
+    add_fused_shape_argument(parser)
     parser.add_argument("--tag", default=None, help="results name suffix (default: backend)")
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args(argv)
+    args.fused_shape = set_fused_shape(args.fused_shape)
     if args.interior_kernel != "auto" and args.solver is not None:
         parser.error("--interior-kernel xla/pallas picks the interior point; drop --solver")
     guide = args.guide_iters
@@ -241,7 +243,8 @@ def _report(rows, args) -> str:
         f"Chunks per second, per-chunk latency, (in brackets) time relative to unguided and "
         f"the share of draws whose chunk was corrected at some Euler step, on {backend}, "
         f"corrections by the {args.solver or 'default'} solver, interior-point kernel "
-        f"{args.interior_kernel} (guidance budget of the "
+        f"{args.interior_kernel}, fused kernel's rows x warps {args.fused_shape} (guidance "
+        f"budget of the "
         f"trajectory rows: {args.guide_iters}); batch 1 over "
         f"{SINGLE_DRAWS} draws in turn:\n\n" + "\n".join(lines)
     )
@@ -255,6 +258,7 @@ def _report(rows, args) -> str:
                 "K": 2,
                 "solver": args.solver or "default",
                 "interior_kernel": args.interior_kernel,
+                "fused_shape": args.fused_shape,
                 "guide_iters": args.guide_iters,
             },
             "rows": rows,

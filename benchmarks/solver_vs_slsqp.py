@@ -36,7 +36,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import write_results  # noqa: E402
+from _common import add_fused_shape_argument, set_fused_shape, write_results  # noqa: E402
 
 SETTINGS = {
     "paper": dict(gamma=0.9, d_safe=0.01, speed=(0.5, 1.5), clearance=(0.005, 0.06)),
@@ -309,6 +309,7 @@ def main(argv=None):
         help="CPU: split the host into this many XLA devices and shard each batch over them "
         "(shard_map), one per core",
     )
+    add_fused_shape_argument(parser)
     args = parser.parse_args(argv)
     if args.host_devices > 1:
         # Must be set before jax starts its backend.
@@ -327,7 +328,7 @@ def main(argv=None):
     backend = jax.default_backend()
     here = os.path.dirname(os.path.abspath(__file__))
     stem = args.out or os.path.join(here, "results", f"solver_vs_slsqp_{backend}")
-    report = dict(args=vars(args), settings={})
+    report = dict(args=vars(args), fused_shape=set_fused_shape(args.fused_shape), settings={})
 
     for setting in args.settings:
         cfg = SETTINGS[setting]
