@@ -15,8 +15,9 @@
 #   shapes   The fused kernel's row tile and warps (1x1: rows one by one, one warp; 32x4)
 #            at 8192 with the fallbacks; the fastest is SHAPE for the steps after it.
 #   guide    The sampler at 8192 with guidance budgets of 8 and 12 iterations (SHAPE).
-#   default  The sampler at batch 1 and 8192 (SHAPE), then the solver table of the default
-#            method at 1 and 8192 (SHAPE), as time allows.
+#   default  The sampler at batch 1 and 8192 (SHAPE).
+#   fused_table  The solver table of the default method at 1 and 8192 (SHAPE), as time
+#            allows.
 set -u
 out=${1:-build/gpu}
 mkdir -p "$out"
@@ -82,6 +83,9 @@ default() {
   timeout "$(cap 140)" python3 benchmarks/sampler_throughput.py --batch-sizes 1 8192 \
     --methods none trajectory --fields mlp_4x512 $(shape_arg) --tag gpu_fused \
     --out "$out" 2>&1 | grep "^| mlp" | tail -3
+  return "${PIPESTATUS[0]}"
+}
+fused_table() {
   timeout "$(left)" python3 benchmarks/solver_vs_slsqp.py --methods auto --dtypes float32 \
     --settings paper --batch-sizes 1 8192 --instances 1000 --rounds 3 $(shape_arg) \
     --out "$out/solver_vs_slsqp_gpu_fused" 2>&1 | grep "^|" | tail -3
