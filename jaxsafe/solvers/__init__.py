@@ -6,7 +6,7 @@
   auglag     safeguarded augmented Lagrangian (dense; any predictor)
   interior   primal-dual interior point on the banded problem of an `AffinePredictor`
   interior_fused  the interior point's iterations as one Pallas (Triton) kernel per solve,
-             for GPUs (`Interior(kernel="pallas")`)
+             the interior point's kernel on GPUs (`Interior(kernel="auto")`)
   linearized sequential linearisation of a costly predictor (an MJX rollout), each
              round's model solved by a dense method
   api        `correct`: validation, the choice of method ("auto": by the predictor's
