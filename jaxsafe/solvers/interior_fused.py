@@ -44,7 +44,8 @@ __all__ = ["BLOCK", "Step", "iterate"]
 
 # Lanes per Triton program, a lane per thread of its first warp.
 BLOCK = 32
-# Warps per program: beyond the first they share the rows' sweeps (ROW_TILE > 1).
+# Warps per program: beyond the first they share the rows' tiles (ROW_TILE > 1); four on
+# (32, 32) tiles were no faster than one warp row by row on an H100 (docs/solvers.md).
 NUM_WARPS = 1
 # The rows' sweeps (slack reset, step lengths, updates, the KKT test's row terms) work on
 # tiles of ROW_TILE rows by BLOCK lanes, each per-row array padded to whole tiles
