@@ -23,16 +23,16 @@ from jaxsafe.solvers import interior
 H, K = 4, 2
 
 
-def _random_problems(n, seed, dtype):
-    """n chunks of H steps pulled through K spheres placed on and beside their paths, with
+def _random_problems(n, seed, dtype, k=K):
+    """n chunks of H steps pulled through k spheres placed on and beside their paths, with
     gamma in [0.2, 1] and d_safe in [0, 0.05] m drawn per chunk."""
     rng = np.random.default_rng(seed)
     actions = rng.normal(0.0, 0.3, (n, H, 7))
     actions[:, :, 0] += rng.uniform(5.0, 10.0, (n, 1))  # 0.05-0.1 m a step along x
     p0 = rng.normal(0.0, 0.01, (n, 3))
-    along = rng.uniform(0.2, 0.35, (n, K, 1)) * np.array([1.0, 0.0, 0.0])
-    centers = p0[:, None] + along + rng.normal(0.0, 0.04, (n, K, 3))
-    radii = rng.uniform(0.02, 0.05, (n, K))
+    along = rng.uniform(0.2, 0.35, (n, k, 1)) * np.array([1.0, 0.0, 0.0])
+    centers = p0[:, None] + along + rng.normal(0.0, 0.04, (n, k, 3))
+    radii = rng.uniform(0.02, 0.05, (n, k))
     gamma = rng.uniform(0.2, 1.0, n)
     d_safe = rng.uniform(0.0, 0.05, n)
     as_array = functools.partial(jnp.asarray, dtype=dtype)
@@ -128,16 +128,16 @@ def test_fused_kernel_warm_started_under_a_traced_budget(x64):
 
 def test_row_tiles_leave_the_iterates_alone(x64, monkeypatch):
     # The rows' sweeps on tiles of 16 rows (interior_fused.ROW_TILE, a GPU tuning knob):
-    # the chain and box rows of a trajectory (32 rows: two whole tiles), and single_step's
-    # two rows padded with 14 masked ones. The same iterates as the XLA kernel's.
+    # three obstacles' chain rows and the box rows of a trajectory, 36 rows in three
+    # tiles, the last padded with 12 masked rows. The same iterates as the XLA kernel's.
     from jaxsafe.solvers import interior_fused
 
     monkeypatch.setattr(interior_fused, "ROW_TILE", 16)
-    for mode, bound, seed in (("trajectory", 1.5, 17), ("single_step", None, 19)):
-        args = _random_problems(40, seed, jnp.float64)
-        _agree(
-            _solver("pallas", mode, bound, args)(*args), _solver("xla", mode, bound, args)(*args)
-        )
+    args = _random_problems(40, 17, jnp.float64, k=3)
+    _agree(
+        _solver("pallas", "trajectory", 1.5, args)(*args),
+        _solver("xla", "trajectory", 1.5, args)(*args),
+    )
 
 
 def test_pallas_kernel_needs_the_approximate_distance():
