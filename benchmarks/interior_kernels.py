@@ -23,7 +23,6 @@ it finished.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import sys
 import time
@@ -32,24 +31,12 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _common import write_results  # noqa: E402
-from solver_vs_slsqp import SEMI_AXES, SETTINGS, STEP, VARIANTS, _stack, make_instances  # noqa: E402
+from solver_vs_slsqp import SETTINGS, _solver, _stack, make_instances, seconds_per_call  # noqa: E402
 
 
 def _timed(fn, args, min_time, rounds):
     """Median seconds per call over `rounds` timings of at least `min_time` each."""
-    import jax
-
-    times = []
-    for _ in range(rounds):
-        calls, start = 0, time.perf_counter()
-        while True:
-            jax.block_until_ready(fn(*args))
-            calls += 1
-            elapsed = time.perf_counter() - start
-            if elapsed >= min_time and calls >= 2:
-                break
-        times.append(elapsed / calls)
-    return float(np.median(times))
+    return float(np.median([seconds_per_call(fn, args, min_time) for _ in range(rounds)]))
 
 
 def _row(kernel, polish, batch, instances, setting, min_time, rounds):
@@ -59,7 +46,8 @@ def _row(kernel, polish, batch, instances, setting, min_time, rounds):
     from jaxsafe.solvers import Status
 
     cfg = SETTINGS[setting]
-    fn = _batched_correct({"xla": "interior-xla", "pallas": "interior-pallas"}[kernel], cfg, polish)
+    variant = {"xla": "interior-xla", "pallas": "interior-pallas"}[kernel]
+    fn = _solver(variant, cfg["gamma"], cfg["d_safe"], jnp.float32, polish=polish)
     reps = [instances[i % len(instances)] for i in range(batch)]
     b = _stack(reps, jnp.float32)
     args = (b["actions"], b["p0"], b["centers"], b["radii"])
@@ -83,40 +71,6 @@ def _row(kernel, polish, batch, instances, setting, min_time, rounds):
         us_per_max_iteration=seconds * 1e6 / max(max_iters, 1),
         statuses={s.name: int((status == s.value).sum()) for s in Status},
     )
-
-
-def _batched_correct(variant, cfg, polish, dtype=None):
-    """solver_vs_slsqp's jit(vmap(correct)) of `variant`, with the fallbacks on or off
-    (`correct(..., polish=...)`), float32 unless `dtype`."""
-    import jax
-    import jax.numpy as jnp
-
-    import jaxsafe
-
-    dtype = dtype or jnp.float32
-    config = jaxsafe.SafetyConfig(
-        semi_axes=jnp.asarray(SEMI_AXES, dtype),
-        d_safe=jnp.asarray(cfg["d_safe"], dtype),
-        gamma=jnp.asarray(cfg["gamma"], dtype),
-    )
-    predictor = jaxsafe.SingleIntegrator(
-        dt=jnp.asarray(0.05, dtype), scale=jnp.asarray(STEP / 0.05, dtype)
-    )
-    name, fields = VARIANTS[variant]
-    method = dataclasses.replace(jaxsafe.solvers.resolve_method(name, predictor), **fields)
-
-    def one(actions, p0, centers, radii):
-        return jaxsafe.correct(
-            actions,
-            p0,
-            jaxsafe.Spheres(centers, radii),
-            config,
-            predictor,
-            method=method,
-            polish=polish,
-        )
-
-    return jax.jit(jax.vmap(one))
 
 
 def _markdown(rows, device):

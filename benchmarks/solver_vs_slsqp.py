@@ -185,7 +185,7 @@ VARIANTS = {
 }
 
 
-def _solver(method, gamma, d_safe, dtype, max_iters=None):
+def _solver(method, gamma, d_safe, dtype, max_iters=None, polish=True):
     import jax
     import jax.numpy as jnp
 
@@ -214,6 +214,7 @@ def _solver(method, gamma, d_safe, dtype, max_iters=None):
             predictor,
             method=variant,
             max_iters=max_iters,
+            polish=polish,
         )
 
     batched = jax.vmap(one)
@@ -267,14 +268,21 @@ def _throughput(fn, instances, batch, dtype, min_time=1.0):
     b = _stack(reps, dtype)
     args = (b["actions"], b["p0"], b["centers"], b["radii"])
     jax.block_until_ready(fn(*args))  # compile
+    return batch / seconds_per_call(fn, args, min_time)
+
+
+def seconds_per_call(fn, args, min_time=1.0):
+    """Mean seconds per call of `fn(*args)` (compiled already) over at least `min_time`
+    seconds and two calls."""
+    import jax
+
     calls, start = 0, time.perf_counter()
     while True:
         jax.block_until_ready(fn(*args))
         calls += 1
         elapsed = time.perf_counter() - start
         if elapsed >= min_time and calls >= 2:
-            break
-    return batch * calls / elapsed
+            return elapsed / calls
 
 
 def main(argv=None):
