@@ -143,6 +143,12 @@ def main(argv=None) -> None:
         help="jaxsafe.solvers.Interior(kernel=...) of the corrections (default: auto, the "
         "solver's own choice); xla or pallas implies the interior point",
     )
+    parser.add_argument(
+        "--no-fallbacks",
+        action="store_true",
+        help="the executed correction without its fallbacks (solver_options polish=False): "
+        "what they cost, set against the default rows",
+    )
     add_fused_shape_argument(parser)
     parser.add_argument("--tag", default=None, help="results name suffix (default: backend)")
     parser.add_argument("--out", type=Path, default=RESULTS)
@@ -166,11 +172,15 @@ def main(argv=None) -> None:
 
         def one(key, field=field, method=method, guide_of=guide_of):
             budget = {"guide_iters": guide_of}
+            options = {}
             if args.interior_kernel != "auto":
-                kernel = jaxsafe.solvers.Interior(kernel=args.interior_kernel)
-                budget["solver_options"] = {"method": kernel}
+                options["method"] = jaxsafe.solvers.Interior(kernel=args.interior_kernel)
             elif args.solver is not None:
-                budget["solver_options"] = {"method": args.solver}
+                options["method"] = args.solver
+            if args.no_fallbacks:
+                options["polish"] = False
+            if options:
+                budget["solver_options"] = options
             return sample_in_setting(field, key, method.removesuffix("_full"), **budget)
 
         fn = jax.jit(jax.vmap(lambda key, one=one: _timed_outputs(one(key))))
@@ -243,8 +253,8 @@ def _report(rows, args) -> str:
         f"Chunks per second, per-chunk latency, (in brackets) time relative to unguided and "
         f"the share of draws whose chunk was corrected at some Euler step, on {backend}, "
         f"corrections by the {args.solver or 'default'} solver, interior-point kernel "
-        f"{args.interior_kernel}, fused kernel's rows x warps {args.fused_shape} (guidance "
-        f"budget of the "
+        f"{args.interior_kernel}, fused kernel's rows x warps {args.fused_shape}, "
+        f"{'without' if args.no_fallbacks else 'with'} the fallbacks (guidance budget of the "
         f"trajectory rows: {args.guide_iters}); batch 1 over "
         f"{SINGLE_DRAWS} draws in turn:\n\n" + "\n".join(lines)
     )
@@ -259,6 +269,7 @@ def _report(rows, args) -> str:
                 "solver": args.solver or "default",
                 "interior_kernel": args.interior_kernel,
                 "fused_shape": args.fused_shape,
+                "fallbacks": not args.no_fallbacks,
                 "guide_iters": args.guide_iters,
             },
             "rows": rows,
