@@ -36,3 +36,14 @@ def test_changed_files_keep_their_names():
     known |= set(_common._git("ls-tree", "-r", "--name-only", "HEAD").splitlines())
     for name in _common.commit_info()["changed_files"] or []:
         assert name.split(" -> ")[-1] in known, name
+
+
+def test_fused_shape_sets_the_kernels_knobs(monkeypatch):
+    from jaxsafe.solvers import interior_fused
+
+    monkeypatch.setattr(interior_fused, "ROW_TILE", interior_fused.ROW_TILE)
+    monkeypatch.setattr(interior_fused, "NUM_WARPS", interior_fused.NUM_WARPS)
+    default = f"{interior_fused.ROW_TILE}x{interior_fused.NUM_WARPS}"
+    assert _common.set_fused_shape(None) == default  # left as it is, and recorded
+    assert _common.set_fused_shape("32X4") == "32x4"
+    assert (interior_fused.ROW_TILE, interior_fused.NUM_WARPS) == (32, 4)
