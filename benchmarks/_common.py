@@ -184,13 +184,19 @@ def add_fused_shape_argument(parser) -> None:
 
 
 def set_fused_shape(shape: str | None) -> str:
-    """Sets the fused interior kernel's row tile and warps per program from "ROWSxWARPS"
-    (before anything is traced); returns the shape in force, for the record."""
+    """Sets the fused interior kernel's row tile and warps per program from "ROWSxWARPS";
+    returns the shape in force, for the record. The kernel reads them when it is traced,
+    and JAX reuses the traces of `jaxsafe.correct`'s inner jitted functions, so a change
+    clears JAX's caches: without that, a second shape in one process reruns the first."""
+    import jax
+
     from jaxsafe.solvers import interior_fused
 
     if shape:
-        tile, warps = (int(x) for x in shape.lower().split("x"))
-        interior_fused.ROW_TILE, interior_fused.NUM_WARPS = tile, warps
+        new = tuple(int(x) for x in shape.lower().split("x"))
+        if new != (interior_fused.ROW_TILE, interior_fused.NUM_WARPS):
+            interior_fused.ROW_TILE, interior_fused.NUM_WARPS = new
+            jax.clear_caches()
     return f"{interior_fused.ROW_TILE}x{interior_fused.NUM_WARPS}"
 
 

@@ -30,8 +30,14 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import write_results  # noqa: E402
-from solver_vs_slsqp import SETTINGS, _solver, _stack, make_instances, seconds_per_call  # noqa: E402
+from _common import set_fused_shape, write_results  # noqa: E402
+from solver_vs_slsqp import (  # noqa: E402
+    SETTINGS,
+    _solver,
+    batch_args,
+    make_instances,
+    seconds_per_call,
+)
 
 
 def _timed(fn, args, min_time, rounds):
@@ -48,9 +54,7 @@ def _row(kernel, polish, batch, instances, setting, min_time, rounds):
     cfg = SETTINGS[setting]
     variant = {"xla": "interior-xla", "pallas": "interior-pallas"}[kernel]
     fn = _solver(variant, cfg["gamma"], cfg["d_safe"], jnp.float32, polish=polish)
-    reps = [instances[i % len(instances)] for i in range(batch)]
-    b = _stack(reps, jnp.float32)
-    args = (b["actions"], b["p0"], b["centers"], b["radii"])
+    args = batch_args(instances, batch, jnp.float32)
     t = time.perf_counter()
     res = jax.block_until_ready(fn(*args))
     first_s = time.perf_counter() - t
@@ -129,9 +133,7 @@ def main(argv=None):
     here = os.path.dirname(os.path.abspath(__file__))
     stem = args.out or os.path.join(here, "results", f"interior_kernels_{backend}")
     instances = make_instances(args.instances, args.setting, args.seed)
-    from jaxsafe.solvers import interior_fused
-
-    default_shape = f"{interior_fused.ROW_TILE}x{interior_fused.NUM_WARPS}"
+    default_shape = set_fused_shape(None)
     runs = [
         (kernel, shape)
         for kernel in args.kernels
@@ -140,8 +142,7 @@ def main(argv=None):
     rows = []
     for kernel, shape in runs:
         if shape:
-            tile, warps = (int(x) for x in shape.split("x"))
-            interior_fused.ROW_TILE, interior_fused.NUM_WARPS = tile, warps
+            set_fused_shape(shape)
         for fallbacks in args.fallbacks:
             for batch in args.batch_sizes:
                 row = _row(

@@ -264,11 +264,16 @@ def _throughput(fn, instances, batch, dtype, min_time=1.0):
     """Instances per second at `batch` (instances tiled to fill it), excluding compilation."""
     import jax
 
-    reps = [instances[i % len(instances)] for i in range(batch)]
-    b = _stack(reps, dtype)
-    args = (b["actions"], b["p0"], b["centers"], b["radii"])
+    args = batch_args(instances, batch, dtype)
     jax.block_until_ready(fn(*args))  # compile
     return batch / seconds_per_call(fn, args, min_time)
+
+
+def batch_args(instances, batch, dtype):
+    """`fn`'s arguments (actions, p0, centers, radii) for `batch` chunks: the instances
+    tiled to fill it, stacked and padded to K_MAX obstacles."""
+    b = _stack([instances[i % len(instances)] for i in range(batch)], dtype)
+    return b["actions"], b["p0"], b["centers"], b["radii"]
 
 
 def seconds_per_call(fn, args, min_time=1.0):

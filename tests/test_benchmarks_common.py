@@ -39,11 +39,17 @@ def test_changed_files_keep_their_names():
 
 
 def test_fused_shape_sets_the_kernels_knobs(monkeypatch):
+    import jax
+
     from jaxsafe.solvers import interior_fused
 
     monkeypatch.setattr(interior_fused, "ROW_TILE", interior_fused.ROW_TILE)
     monkeypatch.setattr(interior_fused, "NUM_WARPS", interior_fused.NUM_WARPS)
     default = f"{interior_fused.ROW_TILE}x{interior_fused.NUM_WARPS}"
     assert _common.set_fused_shape(None) == default  # left as it is, and recorded
+    cleared = []
+    monkeypatch.setattr(jax, "clear_caches", lambda: cleared.append(True))
+    assert _common.set_fused_shape(default) == default and not cleared  # nothing changed
     assert _common.set_fused_shape("32X4") == "32x4"
     assert (interior_fused.ROW_TILE, interior_fused.NUM_WARPS) == (32, 4)
+    assert cleared  # traces of the old shape are not reused
