@@ -44,15 +44,13 @@ __all__ = ["BLOCK", "Step", "iterate"]
 
 # Lanes per Triton program, a lane per thread of its first warp.
 BLOCK = 32
-# Warps per program: beyond the first they share the rows' tiles (ROW_TILE > 1); four on
-# (32, 32) tiles were no faster than one warp row by row on an H100 (docs/solvers.md).
+# Warps per program: beyond the first they share the rows' tiles (ROW_TILE > 1).
 NUM_WARPS = 1
 # The rows' sweeps (slack reset, step lengths, updates, the KKT test's row terms) work on
 # tiles of ROW_TILE rows by BLOCK lanes, each per-row array padded to whole tiles
 # (`_padded_rows`), the padding masked out of every reduction. With one warp a tile is the
-# same work per thread as its rows one by one, plus the tile's layout conversions: on an
-# H100, (32, 32) tiles took 178 us an iteration of the slowest lane at 256 lanes against
-# 88 us row by row (benchmarks/results/interior_kernels_gpu*.md).
+# same work per thread as its rows one by one, plus the tile's layout conversions; rows one
+# by one measured fastest, with one warp or four (docs/solvers.md, "Tiles").
 ROW_TILE = 1
 # The lower triangle of a symmetric 3x3 block, row by row.
 _TRI = ((0, 0), (1, 0), (1, 1), (2, 0), (2, 1), (2, 2))
