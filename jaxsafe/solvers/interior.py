@@ -127,7 +127,7 @@ _KERNELS = ("auto", "xla", "pallas")
 
 def _mu_min(dtype):
     """The floor of the centring target mu (a Python float; `_solve_lanes` says why)."""
-    return 1e-10 if dtype == jnp.float64 else 1e-7
+    return 1e-10 if dtype == jnp.float64 else 1e-8
 
 
 def _fused(st, kernel):
@@ -641,9 +641,12 @@ def _solve_lanes(
     num_rows = st.num_rows
     # The floor trades the inactive rows' multipliers (about mu / s, dropped at the end, so
     # they bound the stationarity error) against the active rows' lam / s (about lam^2 / mu,
-    # the Newton matrix's conditioning). float32, paper setting: 1e-6 left 3 % of the
-    # instances stalled above the KKT tolerance (2.5e-4), 1e-8 1.8 %, 1e-7 0.6 % (at the
-    # 30-iteration budget; lam / s then reaches 1e7-1e8, near float32's resolution).
+    # the Newton matrix's conditioning, which _SIGMA_MAX_F32 caps in float32). At 1e-7 a
+    # row just off the boundary (s about 3e-4) kept a multiplier of about 3e-4, and
+    # dropping it left the answer a little above the KKT tolerance however long it ran
+    # (float32, the sampler benchmark's last corrections: 24 of 8,192; the paper's
+    # instances: 13 of 4,000). At 1e-8: 0 and 10; 1e-9 and 1e-10 changed nothing more
+    # (docs/solvers.md).
     mu_min = jnp.asarray(_mu_min(dtype), dtype)
 
     def make_step(ch):
