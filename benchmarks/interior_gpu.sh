@@ -18,8 +18,8 @@
 #   default  The sampler at batch 1 and 8192 (SHAPE).
 #   fused_table  The solver table of the default method at 1 and 8192 (SHAPE), as time
 #            allows.
-#   fallbacks  The sampler at 8192 with and without the executed correction's fallbacks
-#            (SHAPE), in that order: what the fallback pass costs a batch.
+#   fallbacks  The sampler at batch 1 and 8192 with and without the executed correction's
+#            fallbacks (SHAPE), in that order: what the fallback pass costs a batch.
 set -u
 out=${1:-build/gpu}
 mkdir -p "$out"
@@ -97,7 +97,7 @@ fallbacks() {
   for mode in on off; do
     local flag=""
     [ "$mode" = off ] && flag="--no-fallbacks"
-    timeout "$(cap 80)" python3 benchmarks/sampler_throughput.py --batch-sizes 8192 \
+    timeout "$(cap 110)" python3 benchmarks/sampler_throughput.py --batch-sizes 1 8192 \
       --methods trajectory --fields mlp_4x512 $flag $(shape_arg) \
       --tag gpu_fallbacks_$mode --out "$out" 2>&1 | grep "^| mlp" | tail -2
   done

@@ -425,7 +425,10 @@ def _draw(
             def untouched(chunk):
                 return chunk, jnp.zeros((), dtype), jnp.int32(solvers.Status.SUCCESS), True
 
-            chunk, norm, status, ok = jax.lax.cond(i >= first, corrected, untouched, chunk)
+            if first == 0:  # every step corrects: no branch (on a GPU, a device round trip)
+                chunk, norm, status, ok = corrected(chunk)
+            else:
+                chunk, norm, status, ok = jax.lax.cond(i >= first, corrected, untouched, chunk)
         outputs = (min_barrier(chunk), norm, status, jnp.asarray(ok))
         if return_trace:
             outputs = outputs + (chunk,)

@@ -52,6 +52,10 @@ _POLISH = sqp.SQP(max_iters=100)
 # steps cycle without converging, these converge linearly, and at a fraction of SQP's cost
 # per chunk (docs/solvers.md).
 _GAUSS_NEWTON = interior.Interior(max_iters=60, curvature=False)
+# Then its Newton steps again, with the curvature, warm from the Gauss-Newton answer: a
+# restart resets the centring that the first run drove down, and settles most of the
+# chunks Gauss-Newton leaves at a fraction of SQP's cost on a GPU (docs/solvers.md).
+_RESTART = interior.Interior(max_iters=30)
 
 
 def resolve_method(method, predictor):
@@ -257,12 +261,16 @@ def _solve_at_full_precision(
     polish_opts = opts._replace(
         method=_POLISH.resolved(opts.has_bound), max_iters=_POLISH.max_iters, polish=False
     )
-    gn_opts = opts._replace(method=_GAUSS_NEWTON, max_iters=_GAUSS_NEWTON.max_iters, polish=False)
 
-    def gauss_newton(p, pred, current):
-        """The banded method's Gauss-Newton steps from an unconverged answer (warm)."""
-        delta, lam = current[:2]
-        return _SOLVE[_GAUSS_NEWTON.name](p, pred, gn_opts, delta, lam, tol, feas_tol, None)
+    def warm(method):
+        """A banded stage: `method` warm-started from the unconverged answer."""
+        stage_opts = opts._replace(method=method, max_iters=method.max_iters, polish=False)
+
+        def attempt(p, pred, current):
+            delta, lam = current[:2]
+            return _SOLVE[method.name](p, pred, stage_opts, delta, lam, tol, feas_tol, None)
+
+        return attempt
 
     def keep_better(state, attempt):
         """`attempt` where it converged, or is feasible where `state` is not; `state`
@@ -287,28 +295,19 @@ def _solve_at_full_precision(
     # A method that runs its fallbacks on its own model gets only the last one here.
     on_model = opts.method.model_fallbacks
 
-    def polish(current, prob_args):
-        """For the banded method, its Gauss-Newton variant from the unconverged answer;
-        then SQP from that answer, then SQP from a cold start (not for a method whose
-        fallbacks ran on its model); then, if still infeasible, `restore`."""
-        p = problem.Problem(*prob_args)
-        pred = rebuild(p.predictor_leaves)
-        if banded:
-            current = keep_better(current, gauss_newton(p, pred, current))
-        if on_model:
-            return restored(p, pred, current)
-        delta, lam, iters, viol, kkt = current
+    def sqp_twice(p, pred, current):
+        """SQP from the answer, then, where that did not converge, SQP from zero."""
+        delta, lam = current[:2]
         lo_p, hi_p = problem.box(p)
-        warm = (delta, lam)
         cold = jnp.clip(jnp.zeros_like(delta), lo_p, hi_p)
 
         def attempt(i, state):
             # The answer's own neighbourhood first; an answer stuck at a poor stationary
             # point of the nonconvex chain (e.g. a chunk aimed at an obstacle's centre,
             # where left and right are equally good) is left from zero instead.
-            d0 = jnp.where(i == 0, warm[0], cold)
+            d0 = jnp.where(i == 0, delta, cold)
             g0, jac = problem.linearize(p, pred, opts.mode, d0)
-            l0 = jnp.where(i == 0, warm[1], problem.cold_multipliers(g0, jac, d0))
+            l0 = jnp.where(i == 0, lam, problem.cold_multipliers(g0, jac, d0))
             d2, l2, it2 = sqp.solve(
                 p, pred, polish_opts, d0, l0, tol, feas_tol, _regulariser(jac, reg_rel)
             )
@@ -317,25 +316,59 @@ def _solve_at_full_precision(
 
         def unconverged(carry):
             i, state = carry
-            return (i < 2) & ~((state[3] <= feas_tol) & (state[4] <= tol))
+            return (i < 2) & ~_settled(state)
 
-        _, current = jax.lax.while_loop(
+        return jax.lax.while_loop(
             unconverged, lambda c: (c[0] + 1, attempt(c[0], c[1])), (0, current)
-        )
-        return restored(p, pred, current)
+        )[1]
 
     def restored(p, pred, current):
-        """`restore` where the answer is still infeasible."""
+        """The chunk scaled towards zero motion (`problem.restore`), where one is found."""
         delta, lam, iters, viol, kkt = current
         d3, found = problem.restore(p, pred, opts.mode, delta, feas_tol)
-        use = found & (viol > feas_tol)
         zero_lam = jnp.zeros_like(lam)
         v3, k3 = _measures(p, pred, opts.mode, d3, zero_lam)
-        delta = jnp.where(use, d3, delta)
-        lam = jnp.where(use, zero_lam, lam)
-        return delta, lam, iters, jnp.where(use, v3, viol), jnp.where(use, k3, kkt)
+        pick = lambda new, old: jnp.where(found, new, old)  # noqa: E731
+        return pick(d3, delta), pick(zero_lam, lam), iters, pick(v3, viol), pick(k3, kkt)
 
-    fallback = problem.on_lanes(polish)
+    def _settled(state):
+        return (state[3] <= feas_tol) & (state[4] <= tol)
+
+    def stage(attempt, keep=True):
+        """`attempt(problem, predictor, current)` as one fallback stage: under vmap it runs
+        on the chunks that need it alone (`problem.on_lanes`), gathered anew for each
+        stage, so a batch pays each stage for the chunks that reach it."""
+
+        def apply(current, prob_args):
+            p = problem.Problem(*prob_args)
+            new = attempt(p, rebuild(p.predictor_leaves), current)
+            return keep_better(current, new) if keep else new
+
+        return problem.on_lanes(apply)
+
+    # The fallback stages, each for the chunks still unconverged after the ones before it
+    # (docs/solvers.md, "The executed correction converges"): for the banded method its
+    # Gauss-Newton steps, then its Newton steps restarted (both warm, from the answer);
+    # SQP from the answer and from zero (not for a method whose fallbacks ran on its
+    # model); and, for a chunk still infeasible, the chunk scaled towards zero motion.
+    stages = []
+    if banded:
+        stages += [stage(warm(_GAUSS_NEWTON)), stage(warm(_RESTART))]
+    if not on_model:
+        stages.append(stage(sqp_twice, keep=False))
+    restore_stage = stage(restored, keep=False)
+
+    def chain(need, out, prob_args):
+        for run_stage in stages:
+            out = run_stage(need & ~_settled(out), out, prob_args)
+        return restore_stage(need & (out[3] > feas_tol), out, prob_args)
+
+    def fallback(on, out, prob_args):
+        # One branch for the whole chain: where no chunk of the batch needs it (every
+        # Euler step but the last in the sampler, and most batches), its stages cost one
+        # predicate instead of one each (on a GPU every predicate is a device round trip).
+        need = on & ~_settled(out)
+        return jax.lax.cond(problem.any_lane(need), chain, lambda n, o, a: o, need, out, prob_args)
 
     def run(z0, *args):
         p = problem.Problem(*args[:-1])
@@ -343,8 +376,7 @@ def _solve_at_full_precision(
         reg, on, limit = args[-1]
         out = primary(p, pred, z0, reg, on if opts.polish else jnp.zeros_like(on), limit)
         if opts.polish and opts.diff != "unrolled":
-            ok = (out[3] <= feas_tol) & (out[4] <= tol)
-            out = fallback(~ok & (on > 0), tuple(out), tuple(args[:-1]))
+            out = fallback(on > 0, tuple(out), tuple(args[:-1]))
         return out[:2], out[2:]
 
     # The forward solve's own data after the problem's: SQP's regulariser, the traced

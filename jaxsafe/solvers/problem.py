@@ -448,6 +448,25 @@ def _lane_group(num):
     return min(num, max(16, -(-num // 16)))
 
 
+def any_lane(mask):
+    """Whether `mask` (a bool scalar per chunk) holds for some chunk of the batch: under
+    vmap, one unbatched bool for the whole batch, so that a `lax.cond` on it stays a branch
+    (a batched predicate would run both sides) and work that no chunk needs is skipped at
+    the cost of one predicate. For work whose result is the identity on the chunks whose
+    mask is false, such as `on_lanes`; no derivative (a bool)."""
+
+    @jax.custom_batching.custom_vmap
+    def reduce(m):
+        return m
+
+    @reduce.def_vmap
+    def rule(axis_size, in_batched, m):
+        del axis_size
+        return (jnp.any(m) if in_batched[0] else m), False
+
+    return reduce(jnp.asarray(mask, bool))
+
+
 def on_lanes(fn):
     """`fn(current, operands) -> current'` applied where `mask` holds: `apply(mask, current,
     operands)`. Unbatched, a `lax.cond`. Under vmap, the masked chunks are gathered into
