@@ -174,30 +174,37 @@ def write_results(
 
 
 def add_fused_shape_argument(parser) -> None:
-    """`--fused-shape ROWSxWARPS`: the fused interior kernel's tuning knobs for a run."""
+    """`--fused-shape RxW[xUxP]`: the fused interior kernel's tuning knobs for a run."""
     parser.add_argument(
         "--fused-shape",
         default=None,
-        help="ROWSxWARPS: jaxsafe.solvers.interior_fused.ROW_TILE and NUM_WARPS for this run "
-        "(default: the module's)",
+        help="RxW or RxWxUxP: jaxsafe.solvers.interior_fused.ROW_TILE, NUM_WARPS, ROW_UNROLL "
+        "and POINT_UNROLL for this run (default: the module's)",
     )
 
 
 def set_fused_shape(shape: str | None) -> str:
-    """Sets the fused interior kernel's row tile and warps per program from "ROWSxWARPS";
-    returns the shape in force, for the record. The kernel reads them when it is traced,
-    and JAX reuses the traces of `jaxsafe.correct`'s inner jitted functions, so a change
-    clears JAX's caches: without that, a second shape in one process reruns the first."""
+    """Sets the fused interior kernel's tuning knobs from "ROWSxWARPS[xROW_UNROLLxPOINT_UNROLL]"
+    (`interior_fused.ROW_TILE`, `NUM_WARPS`, `ROW_UNROLL`, `POINT_UNROLL`; the unrolls are
+    1 where not given); returns the knobs in force as such a string, for the record. The
+    kernel reads them when it is traced, and JAX reuses the traces of `jaxsafe.correct`'s
+    inner jitted functions, so a change clears JAX's caches: without that, a second shape
+    in one process reruns the first."""
     import jax
 
-    from jaxsafe.solvers import interior_fused
+    from jaxsafe.solvers import interior_fused as fz
 
+    names = ("ROW_TILE", "NUM_WARPS", "ROW_UNROLL", "POINT_UNROLL")
     if shape:
-        new = tuple(int(x) for x in shape.lower().split("x"))
-        if new != (interior_fused.ROW_TILE, interior_fused.NUM_WARPS):
-            interior_fused.ROW_TILE, interior_fused.NUM_WARPS = new
+        parts = tuple(int(x) for x in shape.lower().split("x"))
+        if len(parts) not in (2, 4) or min(parts) < 1:
+            raise ValueError(f"--fused-shape takes RxW or RxWxUxP positive ints; got {shape!r}")
+        new = parts + (1, 1)[: 4 - len(parts)]
+        if new != tuple(getattr(fz, n) for n in names):
+            for n, v in zip(names, new, strict=True):
+                setattr(fz, n, v)
             jax.clear_caches()
-    return f"{interior_fused.ROW_TILE}x{interior_fused.NUM_WARPS}"
+    return "x".join(str(getattr(fz, n)) for n in names)
 
 
 _T0 = time.perf_counter()

@@ -5,6 +5,8 @@ import re
 import sys
 from pathlib import Path
 
+import pytest
+
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
 import _common  # noqa: E402
 
@@ -41,15 +43,20 @@ def test_changed_files_keep_their_names():
 def test_fused_shape_sets_the_kernels_knobs(monkeypatch):
     import jax
 
-    from jaxsafe.solvers import interior_fused
+    from jaxsafe.solvers import interior_fused as fz
 
-    monkeypatch.setattr(interior_fused, "ROW_TILE", interior_fused.ROW_TILE)
-    monkeypatch.setattr(interior_fused, "NUM_WARPS", interior_fused.NUM_WARPS)
-    default = f"{interior_fused.ROW_TILE}x{interior_fused.NUM_WARPS}"
+    names = ("ROW_TILE", "NUM_WARPS", "ROW_UNROLL", "POINT_UNROLL")
+    for name in names:
+        monkeypatch.setattr(fz, name, getattr(fz, name))
+    default = "x".join(str(getattr(fz, n)) for n in names)
     assert _common.set_fused_shape(None) == default  # left as it is, and recorded
     cleared = []
     monkeypatch.setattr(jax, "clear_caches", lambda: cleared.append(True))
     assert _common.set_fused_shape(default) == default and not cleared  # nothing changed
-    assert _common.set_fused_shape("32X4") == "32x4"
-    assert (interior_fused.ROW_TILE, interior_fused.NUM_WARPS) == (32, 4)
+    assert _common.set_fused_shape("32X4") == "32x4x1x1"  # the unrolls default to 1
+    assert (fz.ROW_TILE, fz.NUM_WARPS, fz.ROW_UNROLL, fz.POINT_UNROLL) == (32, 4, 1, 1)
     assert cleared  # traces of the old shape are not reused
+    assert _common.set_fused_shape("1x1x8x2") == "1x1x8x2"
+    assert (fz.ROW_UNROLL, fz.POINT_UNROLL) == (8, 2)
+    with pytest.raises(ValueError, match="RxWxUxP"):
+        _common.set_fused_shape("1x1x8")

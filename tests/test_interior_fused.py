@@ -126,13 +126,18 @@ def test_fused_kernel_warm_started_under_a_traced_budget(x64):
     np.testing.assert_allclose(fused.delta, xla.delta, atol=1e-6, rtol=0)
 
 
-def test_row_tiles_leave_the_iterates_alone(x64, monkeypatch):
-    # The rows' sweeps on tiles of 16 rows (interior_fused.ROW_TILE, a GPU tuning knob):
-    # three obstacles' chain rows and the box rows of a trajectory, 36 rows in three
-    # tiles, the last padded with 12 masked rows. The same iterates as the XLA kernel's.
+def test_row_tiles_and_unrolled_loops_leave_the_iterates_alone(x64, monkeypatch):
+    # The GPU tuning knobs of interior_fused: the rows' sweeps on tiles of 4 rows, 4 tiles
+    # written out per trip (three obstacles' chain rows and the box rows of a trajectory,
+    # 36 rows in three trips of 16, the last padded with 12 masked rows), and the sweeps
+    # over the H = 4 points 3 per trip (a remainder of 1, of 2 for the H + 1 points). The
+    # same iterates as the XLA kernel's.
     from jaxsafe.solvers import interior_fused
 
-    monkeypatch.setattr(interior_fused, "ROW_TILE", 16)
+    monkeypatch.setattr(interior_fused, "ROW_TILE", 4)
+    monkeypatch.setattr(interior_fused, "ROW_UNROLL", 4)
+    monkeypatch.setattr(interior_fused, "POINT_UNROLL", 3)
+    jax.clear_caches()  # the kernel reads the knobs when traced
     args = _random_problems(40, 17, jnp.float64, k=3)
     _agree(
         _solver("pallas", "trajectory", 1.5, args)(*args),

@@ -52,6 +52,13 @@ NUM_WARPS = 1
 # same work per thread as its rows one by one, plus the tile's layout conversions; rows one
 # by one measured fastest, with one warp or four (docs/solvers.md, "Tiles").
 ROW_TILE = 1
+# Trips of the loops written out per iteration of the compiled loop: ROW_UNROLL tiles per
+# trip of the row sweeps (the per-row arrays padded to whole trips), POINT_UNROLL points
+# per trip of the sweeps over the H points (their remainder written out after the loop).
+# A trip's loads then issue together instead of one trip's after the last's stores; more
+# of them lengthen Triton's compile (docs/solvers.md, "Fused kernel").
+ROW_UNROLL = 1
+POINT_UNROLL = 1
 # The lower triangle of a symmetric 3x3 block, row by row.
 _TRI = ((0, 0), (1, 0), (1, 1), (2, 0), (2, 1), (2, 2))
 _T = {pm: t for t, pm in enumerate(_TRI)}
@@ -91,8 +98,10 @@ class _Rows:
 
 
 def _padded_rows(st):
-    """The per-row arrays' length: the R rows rounded up to whole ROW_TILE tiles."""
-    return -(-st.num_rows // ROW_TILE) * ROW_TILE
+    """The per-row arrays' length: the R rows rounded up to whole trips of ROW_UNROLL
+    tiles of ROW_TILE rows."""
+    trip = ROW_TILE * ROW_UNROLL
+    return -(-st.num_rows // trip) * trip
 
 
 def _input_rows(st):
@@ -134,8 +143,22 @@ def _output_rows(st):
     return _Rows([("y", (3, st.h)), ("s_cbf", (st.hc * st.k,)), ("lam_cbf", (st.hc * st.k,))])
 
 
-def _fori(lo, hi, body, init=0):
-    return jax.lax.fori_loop(lo, hi, body, init)
+def _fori(lo, hi, body, init=0, unroll=1):
+    """`fori_loop(lo, hi, body, init)`, `unroll` trips written out per compiled trip where
+    the bounds are static ints (Pallas's Triton lowering has no `unroll` of its own)."""
+    if unroll == 1 or not (isinstance(lo, int) and isinstance(hi, int)):
+        return jax.lax.fori_loop(lo, hi, body, init)
+    trips, rest = divmod(hi - lo, unroll)
+
+    def trip(t, carry):
+        for u in range(unroll):
+            carry = body(lo + t * unroll + u, carry)
+        return carry
+
+    carry = jax.lax.fori_loop(0, trips, trip, init) if trips else init
+    for j in range(hi - rest, hi):
+        carry = body(j, carry)
+    return carry
 
 
 def _make_kernel(st, max_iters, step_of, dtype):
@@ -179,7 +202,7 @@ def _make_kernel(st, max_iters, step_of, dtype):
 
         def over_rows(body, init=0):
             """body(c, carry) over the per-row arrays' tiles."""
-            return _fori(0, num_tiles, body, init)
+            return _fori(0, num_tiles, body, init, ROW_UNROLL)
 
         def lanes(v):
             """A per-lane (BLOCK,) vector as a row of a tile."""
@@ -240,7 +263,7 @@ def _make_kernel(st, max_iters, step_of, dtype):
                             put("cv", (t, j, q), hess[i][m] * (scale[i] * c[m]))
                 return carry
 
-            _fori(0, h + 1, point)
+            _fori(0, h + 1, point, unroll=POINT_UNROLL)
 
             def chain(j, carry):
                 for q in range(k):
@@ -248,7 +271,7 @@ def _make_kernel(st, max_iters, step_of, dtype):
                     put("g", (row_cbf(j, q),), (wn * now + wp * before) / cbar)
                 return carry
 
-            _fori(0, hc, chain)
+            _fori(0, hc, chain, unroll=POINT_UNROLL)
             if st.has_bound:
 
                 def box(j, carry):
@@ -258,7 +281,7 @@ def _make_kernel(st, max_iters, step_of, dtype):
                         put("g", (row_lo(i, j),), dv - xin("lo", i, j))
                     return carry
 
-                _fori(0, h, box)
+                _fori(0, h, box, unroll=POINT_UNROLL)
 
         def test():
             """`interior`'s test at (y, s, lam): violation <= feas_tol and KKT residual <=
@@ -283,7 +306,7 @@ def _make_kernel(st, max_iters, step_of, dtype):
                     biggest = jnp.maximum(biggest, jnp.abs(dv))
                 return (*totals, stat, biggest)
 
-            _, _, _, stat, biggest = _fori(0, h, back, (zero,) * 5)
+            _, _, _, stat, biggest = _fori(0, h, back, (zero,) * 5, unroll=POINT_UNROLL)
 
             def rows(c, carry):
                 viol, comp = carry
@@ -454,9 +477,9 @@ def _make_kernel(st, max_iters, step_of, dtype):
                     put("rhs", (i, j), val - get("gf", i, j))
                 return carry
 
-            _fori(0, h, rhs)
-            _fori(0, h, forward, (zero,) * 3)
-            _fori(0, h, backward, (zero,) * 3)
+            _fori(0, h, rhs, unroll=POINT_UNROLL)
+            _fori(0, h, forward, (zero,) * 3, unroll=POINT_UNROLL)
+            _fori(0, h, backward, (zero,) * 3, unroll=POINT_UNROLL)
 
             def chain_ds(j, carry):
                 for q in range(k):
@@ -467,7 +490,7 @@ def _make_kernel(st, max_iters, step_of, dtype):
                     put(ds_name, (r,), jd + get("rp", r))
                 return carry
 
-            _fori(0, hc, chain_ds)
+            _fori(0, hc, chain_ds, unroll=POINT_UNROLL)
             if st.has_bound:
 
                 def box_ds(j, carry):
@@ -477,7 +500,7 @@ def _make_kernel(st, max_iters, step_of, dtype):
                         put(ds_name, (row_lo(i, j),), dd + get("rp", row_lo(i, j)))
                     return carry
 
-                _fori(0, h, box_ds)
+                _fori(0, h, box_ds, unroll=POINT_UNROLL)
 
             def rows_dl(c, carry):
                 alpha_p, alpha_d = carry
@@ -504,10 +527,10 @@ def _make_kernel(st, max_iters, step_of, dtype):
             derivatives()
             ok = test()
             mu_now = over_rows(reset, zero) / nrows
-            _fori(0, h, blocks)
+            _fori(0, h, blocks, unroll=POINT_UNROLL)
             use_curvature = warm | (k_lane >= step_of.gauss_newton_iters)
             start = (zero,) * 6 + (true,)
-            finite = _fori(0, h, cholesky(use_curvature), start)[6]
+            finite = _fori(0, h, cholesky(use_curvature), start, unroll=POINT_UNROLL)[6]
             if st.curvature:
                 # Lanes whose curvature matrix is not positive definite take a Gauss-Newton
                 # step; the sweep is repeated only where a lane of the block needs it.
@@ -521,7 +544,7 @@ def _make_kernel(st, max_iters, step_of, dtype):
                     put("gf", (i, j), delta("y", i, j) - nxt)
                 return carry
 
-            _fori(0, h, grad_f)
+            _fori(0, h, grad_f, unroll=POINT_UNROLL)
             ap, ad = direction(False, None)
 
             def affine_mu(c, total):
@@ -546,7 +569,7 @@ def _make_kernel(st, max_iters, step_of, dtype):
                     fin = fin & jnp.isfinite(get("y", i, j) + alpha_p * get("dy", i, j))
                 return fin
 
-            fin = _fori(0, h, points_finite, over_rows(rows_finite, true))
+            fin = _fori(0, h, points_finite, over_rows(rows_finite, true), unroll=POINT_UNROLL)
             return ok, alpha_p, alpha_d, fin
 
         def live(carry):
@@ -576,7 +599,7 @@ def _make_kernel(st, max_iters, step_of, dtype):
                 return c_
 
             over_rows(rows_update)
-            _fori(0, h, points_update)
+            _fori(0, h, points_update, unroll=POINT_UNROLL)
             return (
                 jnp.where(passed, k_lane, iterations),
                 done | passed,
