@@ -20,6 +20,8 @@
 #            allows.
 #   fallbacks  The sampler at batch 1 and 8192 with and without the executed correction's
 #            fallbacks (SHAPE), in that order: what the fallback pass costs a batch.
+#   unroll   The sampler at batch 1 and 8192 for each of UNROLL_SHAPES (default 1x1x1x1
+#            1x1x8x1 1x1x8x2: rows x warps x row trips x point trips per compiled trip).
 set -u
 out=${1:-build/gpu}
 mkdir -p "$out"
@@ -100,6 +102,14 @@ fallbacks() {
     timeout "$(cap 110)" python3 benchmarks/sampler_throughput.py --batch-sizes 1 8192 \
       --methods trajectory --fields mlp_4x512 $flag $(shape_arg) \
       --tag gpu_fallbacks_$mode --out "$out" 2>&1 | grep "^| mlp" | tail -2
+  done
+  return "${PIPESTATUS[0]}"
+}
+unroll() {
+  for s in ${UNROLL_SHAPES:-1x1x1x1 1x1x8x1 1x1x8x2}; do
+    timeout "$(cap 140)" python3 benchmarks/sampler_throughput.py --batch-sizes 1 8192 \
+      --methods trajectory --fields mlp_4x512 --fused-shape "$s" --tag "gpu_unroll_$s" \
+      --out "$out" 2>&1 | grep "^| mlp\|compile" | tail -3
   done
   return "${PIPESTATUS[0]}"
 }

@@ -714,6 +714,30 @@ def test_fallbacks_converge_what_the_method_leaves(x64):
             np.testing.assert_array_equal(got, np.where(lanes, want_on, want_off))
 
 
+def test_any_lane_is_one_predicate_for_the_batch():
+    # The fallbacks' gate: under vmap one bool for the whole batch, so that a cond on it
+    # stays a branch (skipped where no chunk needs it) instead of running both sides.
+    from jaxsafe.solvers import problem
+
+    def bump_if_any(m, x):
+        return jax.lax.cond(problem.any_lane(m), lambda v: v + 1.0, lambda v: v, x)
+
+    x = jnp.arange(4.0)
+    some, none = jnp.asarray([False, True, False, False]), jnp.zeros(4, bool)
+    np.testing.assert_array_equal(jax.vmap(bump_if_any)(some, x), x + 1.0)
+    np.testing.assert_array_equal(jax.vmap(bump_if_any)(none, x), x)
+    assert bool(problem.any_lane(True)) and not bool(problem.any_lane(False))
+    prims = {e.primitive.name for e in jax.make_jaxpr(jax.vmap(bump_if_any))(some, x).eqns}
+    assert "cond" in prims and "select_n" not in prims
+    # Nested batches (a sweep over settings of a batch of draws): one predicate too.
+    grid = jnp.zeros((3, 4), bool).at[2, 1].set(True)
+    nested = jax.vmap(jax.vmap(bump_if_any))
+    np.testing.assert_array_equal(nested(grid, jnp.zeros((3, 4))), jnp.ones((3, 4)))
+    np.testing.assert_array_equal(nested(grid & False, jnp.zeros((3, 4))), jnp.zeros((3, 4)))
+    prims = {e.primitive.name for e in jax.make_jaxpr(nested)(grid, jnp.zeros((3, 4))).eqns}
+    assert "cond" in prims and "select_n" not in prims
+
+
 def test_restore_blends_towards_zero_motion(x64):
     # The last fallback on its own: from a wildly infeasible correction it returns one that
     # satisfies the chain, along the segment towards zero motion.

@@ -450,7 +450,7 @@ def _lane_group(num):
 
 def any_lane(mask):
     """Whether `mask` (a bool scalar per chunk) holds for some chunk of the batch: under
-    vmap, one unbatched bool for the whole batch, so that a `lax.cond` on it stays a branch
+    vmap (nested or not), one unbatched bool for the whole batch, so that a `lax.cond` on it stays a branch
     (a batched predicate would run both sides) and work that no chunk needs is skipped at
     the cost of one predicate. For work whose result is the identity on the chunks whose
     mask is false, such as `on_lanes`; no derivative (a bool)."""
@@ -461,8 +461,9 @@ def any_lane(mask):
 
     @reduce.def_vmap
     def rule(axis_size, in_batched, m):
+        # Through `reduce` again, so that an enclosing vmap reduces its own axis as well.
         del axis_size
-        return (jnp.any(m) if in_batched[0] else m), False
+        return (reduce(jnp.any(m)) if in_batched[0] else m), False
 
     return reduce(jnp.asarray(mask, bool))
 
