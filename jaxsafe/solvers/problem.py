@@ -450,10 +450,10 @@ def _lane_group(num):
 
 def any_lane(mask):
     """Whether `mask` (a bool scalar per chunk) holds for some chunk of the batch: under
-    vmap (nested or not), one unbatched bool for the whole batch, so that a `lax.cond` on it stays a branch
-    (a batched predicate would run both sides) and work that no chunk needs is skipped at
-    the cost of one predicate. For work whose result is the identity on the chunks whose
-    mask is false, such as `on_lanes`; no derivative (a bool)."""
+    vmap (nested or not), one unbatched bool for the whole batch, so that a `lax.cond` on
+    it stays a branch (a batched predicate would run both sides) and work that no chunk
+    needs is skipped at the cost of one predicate. For work whose result is the identity
+    on the chunks whose mask is false, such as `on_lanes`; no derivative (a bool)."""
 
     @jax.custom_batching.custom_vmap
     def reduce(m):
