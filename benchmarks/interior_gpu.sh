@@ -20,6 +20,8 @@
 #            allows.
 #   fallbacks  The sampler at batch 1 and 8192 with and without the executed correction's
 #            fallbacks (SHAPE), in that order: what the fallback pass costs a batch.
+#   profile  sampler_profile.py at batch 1: each program's device work from a trace (the
+#            fused kernel's share, the XLA kernels around it, the waits).
 #   unroll   The sampler at batch 1 and 8192 for each of UNROLL_SHAPES (default 1x1x1x1
 #            1x1x8x1 1x1x8x2: rows x warps x row trips x point trips per compiled trip).
 set -u
@@ -103,6 +105,11 @@ fallbacks() {
       --methods trajectory --fields mlp_4x512 $flag $(shape_arg) \
       --tag gpu_fallbacks_$mode --out "$out" 2>&1 | grep "^| mlp" | tail -2
   done
+  return "${PIPESTATUS[0]}"
+}
+profile() {
+  timeout "$(cap 200)" python3 benchmarks/sampler_profile.py $(shape_arg) --tag gpu_1 \
+    --out "$out" 2>&1 | grep "ms per call" | tail -3
   return "${PIPESTATUS[0]}"
 }
 unroll() {
