@@ -110,7 +110,8 @@ def main():
         if work is not None:
             row.update(busy_ms=work[0], events=work[1], kernels=work[2])
         rows.append(row)
-        print(f"{name}: {row['wall_ms']:.3f} ms per call" + (f", busy {work[0]:.3f} ms" if work else ""))
+        busy = f", busy {work[0]:.3f} ms" if work else ""
+        print(f"{name}: {row['wall_ms']:.3f} ms per call{busy}")
 
     backend = jax.default_backend()
     device = jax.devices()[0].device_kind
