@@ -21,7 +21,9 @@
 #   fallbacks  The sampler at batch 1 and 8192 with and without the executed correction's
 #            fallbacks (SHAPE), in that order: what the fallback pass costs a batch.
 #   profile  sampler_profile.py at batch 1: each program's device work from a trace (the
-#            fused kernel's share, the XLA kernels around it, the waits).
+#            fused kernel's share, the XLA kernels around it, the waits); then the same
+#            with while loops and conditionals in XLA's command buffers (CUDA graphs), so
+#            that a branch's predicate need not travel to the host.
 #   unroll   The sampler at batch 1 and 8192 for each of UNROLL_SHAPES (default 1x1x1x1
 #            1x1x8x1 1x1x8x2: rows x warps x row trips x point trips per compiled trip).
 set -u
@@ -110,6 +112,10 @@ fallbacks() {
 profile() {
   timeout "$(cap 200)" python3 benchmarks/sampler_profile.py $(shape_arg) --tag gpu_1 \
     --out "$out" 2>&1 | grep "ms per call" | tail -3
+  local graphs=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL
+  XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=$graphs" timeout "$(cap 200)" \
+    python3 benchmarks/sampler_profile.py $(shape_arg) --tag gpu_1_graphs \
+    --programs trajectory trajectory_no_fallbacks --out "$out" 2>&1 | grep "ms per call" | tail -2
   return "${PIPESTATUS[0]}"
 }
 unroll() {
