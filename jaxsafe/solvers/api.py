@@ -531,7 +531,8 @@ def correct(
       action_bound: () or (3,) > 0: |a[:, :3] + delta| <= action_bound, action units.
       diff: "implicit" (KKT implicit function theorem, reverse mode) or "unrolled".
       polish: run the fallbacks (`jaxsafe.solvers.problem`) on chunks the method leaves
-        unconverged: SQP from its answer, then, if still infeasible, the chunk scaled
+        unconverged: for the interior point its Gauss-Newton steps and a restart, then
+        SQP from the answer and from zero, then, if still infeasible, the chunk scaled
         towards zero motion. Only with diff="implicit". A Python bool is static (False
         compiles no fallbacks); a boolean scalar array is traced: the fallbacks are
         compiled and run only where it is true, so that solves which differ only in it

@@ -29,14 +29,19 @@ and `model_fallbacks` (its fallbacks ran on its own model: on the true predictor
 Status codes (`Status`, one per chunk; diffrax-RESULTS style, the worst that applies; each
 code's `message` says what happened and what to do).
 
-Fallbacks, in order, for a chunk whose solve did not pass the KKT test:
+Fallbacks, in order, for a chunk whose solve did not pass the KKT test (`correct` runs
+each as a stage of its own through `on_lanes`, for the chunks still unconverged, behind one
+`any_lane` branch; docs/solvers.md):
+  banded   for the banded method (the interior point), its Gauss-Newton steps and then its
+           Newton steps with the curvature, each warm-started from the answer.
   polish   SQP (`jaxsafe.solvers.sqp`), warm-started from the answer and its multipliers,
            and where that does not converge SQP again from zero (an answer stuck at a poor
            stationary point of the nonconvex chain, e.g. between passing an obstacle on
-           its left and on its right, is not left from its own neighbourhood); each result
-           kept if it converged, or if it is feasible where the answer was not. Under vmap
-           only the unconverged chunks run it: they are gathered into a batch of their own
-           (`on_lanes`), so the batch's cost stays that of its primary method.
+           its left and on its right, is not left from its own neighbourhood). Each
+           stage's result is kept if it converged, or if it is feasible where the answer
+           was not. Under vmap only the chunks a stage serves run it: they are gathered
+           into a batch of their own (`on_lanes`), so the batch's cost stays that of its
+           primary method.
   restore  if still infeasible: the answer's translation scaled towards zero motion,
            a <- (1 - t) (a + delta) on dims 0..2, with the smallest t on a grid that makes
            the chain hold. Zero motion (t = 1) satisfies every constraint whenever p_0 is
