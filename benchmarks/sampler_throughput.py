@@ -253,7 +253,8 @@ def _report(rows, args) -> str:
         f"Chunks per second, per-chunk latency, (in brackets) time relative to unguided and "
         f"the share of draws whose chunk was corrected at some Euler step, on {backend}, "
         f"corrections by the {args.solver or 'default'} solver, interior-point kernel "
-        f"{args.interior_kernel}, fused kernel's rows x warps {args.fused_shape}, "
+        f"{args.interior_kernel}, fused kernel's knobs (rows x warps x row trips x point "
+        f"trips) {args.fused_shape}, "
         f"{'without' if args.no_fallbacks else 'with'} the fallbacks (guidance budget of the "
         f"trajectory rows: {args.guide_iters}); batch 1 over "
         f"{SINGLE_DRAWS} draws in turn:\n\n" + "\n".join(lines)

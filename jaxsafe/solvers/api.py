@@ -53,8 +53,8 @@ _POLISH = sqp.SQP(max_iters=100)
 # per chunk (docs/solvers.md).
 _GAUSS_NEWTON = interior.Interior(max_iters=60, curvature=False)
 # Then its Newton steps again, with the curvature, warm from the Gauss-Newton answer: a
-# restart resets the centring that the first run drove down, and settles most of the
-# chunks Gauss-Newton leaves at a fraction of SQP's cost on a GPU (docs/solvers.md).
+# restart resets the centring that the first run drove down, and settles some of the
+# chunks Gauss-Newton leaves, each at a fraction of SQP's cost on a GPU (docs/solvers.md).
 _RESTART = interior.Interior(max_iters=30)
 
 
@@ -272,13 +272,16 @@ def _solve_at_full_precision(
 
         return attempt
 
+    def settled(state):
+        """Whether (delta, lam, iterations, violation, KKT residual) passes the test."""
+        return (state[3] <= feas_tol) & (state[4] <= tol)
+
     def keep_better(state, attempt):
         """`attempt` where it converged, or is feasible where `state` is not; `state`
         otherwise. Iterations add up."""
         delta, lam, iters, viol, kkt = state
         d2, l2, it2, v2, k2 = attempt
-        ok2 = v2 <= feas_tol
-        better = (ok2 & (k2 <= tol)) | (ok2 & (viol > feas_tol))
+        better = settled(attempt) | ((v2 <= feas_tol) & (viol > feas_tol))
         pick = lambda new, old: jnp.where(better, new, old)  # noqa: E731
         return pick(d2, delta), pick(l2, lam), iters + it2, pick(v2, viol), pick(k2, kkt)
 
@@ -316,7 +319,7 @@ def _solve_at_full_precision(
 
         def unconverged(carry):
             i, state = carry
-            return (i < 2) & ~_settled(state)
+            return (i < 2) & ~settled(state)
 
         return jax.lax.while_loop(
             unconverged, lambda c: (c[0] + 1, attempt(c[0], c[1])), (0, current)
@@ -330,9 +333,6 @@ def _solve_at_full_precision(
         v3, k3 = _measures(p, pred, opts.mode, d3, zero_lam)
         pick = lambda new, old: jnp.where(found, new, old)  # noqa: E731
         return pick(d3, delta), pick(zero_lam, lam), iters, pick(v3, viol), pick(k3, kkt)
-
-    def _settled(state):
-        return (state[3] <= feas_tol) & (state[4] <= tol)
 
     def stage(attempt, keep=True):
         """`attempt(problem, predictor, current)` as one fallback stage: under vmap it runs
@@ -360,14 +360,14 @@ def _solve_at_full_precision(
 
     def chain(need, out, prob_args):
         for run_stage in stages:
-            out = run_stage(need & ~_settled(out), out, prob_args)
+            out = run_stage(need & ~settled(out), out, prob_args)
         return restore_stage(need & (out[3] > feas_tol), out, prob_args)
 
     def fallback(on, out, prob_args):
         # One branch for the whole chain: where no chunk of the batch needs it (every
         # Euler step but the last in the sampler, and most batches), its stages cost one
         # predicate instead of one each (on a GPU every predicate is a device round trip).
-        need = on & ~_settled(out)
+        need = on & ~settled(out)
         return jax.lax.cond(problem.any_lane(need), chain, lambda n, o, a: o, need, out, prob_args)
 
     def run(z0, *args):

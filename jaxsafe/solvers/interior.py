@@ -641,12 +641,11 @@ def _solve_lanes(
     num_rows = st.num_rows
     # The floor trades the inactive rows' multipliers (about mu / s, dropped at the end, so
     # they bound the stationarity error) against the active rows' lam / s (about lam^2 / mu,
-    # the Newton matrix's conditioning, which _SIGMA_MAX_F32 caps in float32). At 1e-7 a
-    # row just off the boundary (s about 3e-4) kept a multiplier of about 3e-4, and
-    # dropping it left the answer a little above the KKT tolerance however long it ran
-    # (float32, the sampler benchmark's last corrections: 24 of 8,192; the paper's
-    # instances: 13 of 4,000). At 1e-8: 0 and 10; 1e-9 and 1e-10 changed nothing more
-    # (docs/solvers.md).
+    # the Newton matrix's conditioning, which _SIGMA_MAX_F32 caps in float32). Too high a
+    # floor leaves a row just off its boundary with a multiplier of about mu / s, and
+    # dropping it leaves the answer a little above the KKT tolerance however long the
+    # solve runs; the float32 floor's measurements: docs/solvers.md ("The executed
+    # correction converges").
     mu_min = jnp.asarray(_mu_min(dtype), dtype)
 
     def make_step(ch):

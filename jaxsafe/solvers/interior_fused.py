@@ -204,6 +204,10 @@ def _make_kernel(st, max_iters, step_of, dtype):
             """body(c, carry) over the per-row arrays' tiles."""
             return _fori(0, num_tiles, body, init, ROW_UNROLL)
 
+        def over_points(n, body, init=0):
+            """body(j, carry) over the points j < n (H, H + 1 or Hc of them)."""
+            return _fori(0, n, body, init, POINT_UNROLL)
+
         def lanes(v):
             """A per-lane (BLOCK,) vector as a row of a tile."""
             return v[None, :]
@@ -263,7 +267,7 @@ def _make_kernel(st, max_iters, step_of, dtype):
                             put("cv", (t, j, q), hess[i][m] * (scale[i] * c[m]))
                 return carry
 
-            _fori(0, h + 1, point, unroll=POINT_UNROLL)
+            over_points(h + 1, point)
 
             def chain(j, carry):
                 for q in range(k):
@@ -271,7 +275,7 @@ def _make_kernel(st, max_iters, step_of, dtype):
                     put("g", (row_cbf(j, q),), (wn * now + wp * before) / cbar)
                 return carry
 
-            _fori(0, hc, chain, unroll=POINT_UNROLL)
+            over_points(hc, chain)
             if st.has_bound:
 
                 def box(j, carry):
@@ -281,7 +285,7 @@ def _make_kernel(st, max_iters, step_of, dtype):
                         put("g", (row_lo(i, j),), dv - xin("lo", i, j))
                     return carry
 
-                _fori(0, h, box, unroll=POINT_UNROLL)
+                over_points(h, box)
 
         def test():
             """`interior`'s test at (y, s, lam): violation <= feas_tol and KKT residual <=
@@ -306,7 +310,7 @@ def _make_kernel(st, max_iters, step_of, dtype):
                     biggest = jnp.maximum(biggest, jnp.abs(dv))
                 return (*totals, stat, biggest)
 
-            _, _, _, stat, biggest = _fori(0, h, back, (zero,) * 5, unroll=POINT_UNROLL)
+            _, _, _, stat, biggest = over_points(h, back, (zero,) * 5)
 
             def rows(c, carry):
                 viol, comp = carry
@@ -477,9 +481,9 @@ def _make_kernel(st, max_iters, step_of, dtype):
                     put("rhs", (i, j), val - get("gf", i, j))
                 return carry
 
-            _fori(0, h, rhs, unroll=POINT_UNROLL)
-            _fori(0, h, forward, (zero,) * 3, unroll=POINT_UNROLL)
-            _fori(0, h, backward, (zero,) * 3, unroll=POINT_UNROLL)
+            over_points(h, rhs)
+            over_points(h, forward, (zero,) * 3)
+            over_points(h, backward, (zero,) * 3)
 
             def chain_ds(j, carry):
                 for q in range(k):
@@ -490,7 +494,7 @@ def _make_kernel(st, max_iters, step_of, dtype):
                     put(ds_name, (r,), jd + get("rp", r))
                 return carry
 
-            _fori(0, hc, chain_ds, unroll=POINT_UNROLL)
+            over_points(hc, chain_ds)
             if st.has_bound:
 
                 def box_ds(j, carry):
@@ -500,7 +504,7 @@ def _make_kernel(st, max_iters, step_of, dtype):
                         put(ds_name, (row_lo(i, j),), dd + get("rp", row_lo(i, j)))
                     return carry
 
-                _fori(0, h, box_ds, unroll=POINT_UNROLL)
+                over_points(h, box_ds)
 
             def rows_dl(c, carry):
                 alpha_p, alpha_d = carry
@@ -527,10 +531,10 @@ def _make_kernel(st, max_iters, step_of, dtype):
             derivatives()
             ok = test()
             mu_now = over_rows(reset, zero) / nrows
-            _fori(0, h, blocks, unroll=POINT_UNROLL)
+            over_points(h, blocks)
             use_curvature = warm | (k_lane >= step_of.gauss_newton_iters)
             start = (zero,) * 6 + (true,)
-            finite = _fori(0, h, cholesky(use_curvature), start, unroll=POINT_UNROLL)[6]
+            finite = over_points(h, cholesky(use_curvature), start)[6]
             if st.curvature:
                 # Lanes whose curvature matrix is not positive definite take a Gauss-Newton
                 # step; the sweep is repeated only where a lane of the block needs it.
@@ -544,7 +548,7 @@ def _make_kernel(st, max_iters, step_of, dtype):
                     put("gf", (i, j), delta("y", i, j) - nxt)
                 return carry
 
-            _fori(0, h, grad_f, unroll=POINT_UNROLL)
+            over_points(h, grad_f)
             ap, ad = direction(False, None)
 
             def affine_mu(c, total):
@@ -569,7 +573,7 @@ def _make_kernel(st, max_iters, step_of, dtype):
                     fin = fin & jnp.isfinite(get("y", i, j) + alpha_p * get("dy", i, j))
                 return fin
 
-            fin = _fori(0, h, points_finite, over_rows(rows_finite, true), unroll=POINT_UNROLL)
+            fin = over_points(h, points_finite, over_rows(rows_finite, true))
             return ok, alpha_p, alpha_d, fin
 
         def live(carry):
@@ -599,7 +603,7 @@ def _make_kernel(st, max_iters, step_of, dtype):
                 return c_
 
             over_rows(rows_update)
-            _fori(0, h, points_update, unroll=POINT_UNROLL)
+            over_points(h, points_update)
             return (
                 jnp.where(passed, k_lane, iterations),
                 done | passed,

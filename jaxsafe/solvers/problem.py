@@ -459,18 +459,19 @@ def any_lane(mask):
     it stays a branch (a batched predicate would run both sides) and work that no chunk
     needs is skipped at the cost of one predicate. For work whose result is the identity
     on the chunks whose mask is false, such as `on_lanes`; no derivative (a bool)."""
+    return _any_lane(jnp.asarray(mask, bool))
 
-    @jax.custom_batching.custom_vmap
-    def reduce(m):
-        return m
 
-    @reduce.def_vmap
-    def rule(axis_size, in_batched, m):
-        # Through `reduce` again, so that an enclosing vmap reduces its own axis as well.
-        del axis_size
-        return (reduce(jnp.any(m)) if in_batched[0] else m), False
+@jax.custom_batching.custom_vmap
+def _any_lane(m):
+    return m
 
-    return reduce(jnp.asarray(mask, bool))
+
+@_any_lane.def_vmap
+def _any_lane_rule(axis_size, in_batched, m):
+    # Through `_any_lane` again, so that an enclosing vmap reduces its own axis as well.
+    del axis_size
+    return (_any_lane(jnp.any(m)) if in_batched[0] else m), False
 
 
 def on_lanes(fn):
