@@ -526,10 +526,9 @@ def _make_kernel(st, max_iters, step_of, dtype):
             return over_rows(rows_dl, (zero + 1.0, zero + 1.0))
 
         def step(k_lane):
-            """Measures the state and writes the next iterate's direction; returns the
-            test at the state, the step lengths and whether the step is finite."""
-            derivatives()
-            ok = test()
+            """The next iterate's direction from the state's derivatives (in the scratch
+            already, from `measure`); returns the step lengths and whether the step is
+            finite."""
             mu_now = over_rows(reset, zero) / nrows
             over_points(h, blocks)
             use_curvature = warm | (k_lane >= step_of.gauss_newton_iters)
@@ -574,18 +573,27 @@ def _make_kernel(st, max_iters, step_of, dtype):
                 return fin
 
             fin = over_points(h, points_finite, over_rows(rows_finite, true))
-            return ok, alpha_p, alpha_d, fin
+            return alpha_p, alpha_d, fin
 
         def live(carry):
             _, done, k_lane = carry
             return ~done & (k_lane < limit)
 
-        def advance(carry):
+        def measure(carry):
+            """The derivatives at the state (into the scratch, for the next step) and its
+            test: a running lane that passes stops at its step count."""
+            derivatives()
+            passed = test() & live(carry)
             iterations, done, k_lane = carry
-            ok, alpha_p, alpha_d, fin = step(k_lane)
-            running = live(carry)
-            passed = ok & running
-            moved = running & ~ok
+            return jnp.where(passed, k_lane, iterations), done | passed, k_lane
+
+        def advance(carry):
+            # Every live lane has failed the test at its state (`measure`): it moves. The
+            # test at the new state comes after the move, so a lane's last (passing) test
+            # costs no direction.
+            iterations, done, k_lane = carry
+            moved = live(carry)
+            alpha_p, alpha_d, fin = step(k_lane)
             write = moved & fin
 
             def rows_update(c, carry):
@@ -604,11 +612,7 @@ def _make_kernel(st, max_iters, step_of, dtype):
 
             over_rows(rows_update)
             over_points(h, points_update)
-            return (
-                jnp.where(passed, k_lane, iterations),
-                done | passed,
-                jnp.where(moved, k_lane + 1, k_lane),
-            )
+            return measure((iterations, done, jnp.where(moved, k_lane + 1, k_lane)))
 
         def copy_in(c, carry):
             for name in ("s", "lam"):
@@ -623,7 +627,7 @@ def _make_kernel(st, max_iters, step_of, dtype):
         iterations, _, _ = jax.lax.while_loop(
             lambda cr: jnp.max(jnp.where(live(cr), 1, 0)) > 0,
             advance,
-            (limit, zero_i > 0, zero_i),
+            measure((limit, zero_i > 0, zero_i)),
         )
         for i in range(3):
             for j in range(h):
