@@ -96,6 +96,31 @@ def _schedule(method: str, num_steps: int, correct_from: int) -> tuple[str | Non
     return "single_step", num_steps - 1
 
 
+# The `jaxsafe.correct` options that `jaxsafe.solvers.polish` takes too.
+_POLISH_OPTIONS = ("method", "action_bound", "tol", "feas_tol")
+
+
+def _no_correction(chunk, p0, obstacles, config, predictor, mode) -> solvers.Correction:
+    """A `Correction` of `chunk`'s shapes holding nothing (zero delta, SUCCESS): the scan's
+    placeholder before its first correction."""
+    dtype = chunk.dtype
+    barriers_per_point = jax.eval_shape(
+        lambda c: barriers.barrier_values(predictor(c, p0), obstacles, config), chunk
+    ).shape[1]
+    rows = chunk.shape[0] if mode == "trajectory" else 1
+    zero = jnp.zeros((), dtype)
+    return solvers.Correction(
+        actions=chunk,
+        delta=jnp.zeros((chunk.shape[0], 3), dtype),
+        max_violation=zero,
+        iterations=jnp.zeros((), jnp.int32),
+        converged=jnp.asarray(True),
+        status=jnp.asarray(solvers.Status.SUCCESS, jnp.int32),
+        multipliers=jnp.zeros((rows, barriers_per_point), dtype),
+        kkt_residual=zero,
+    )
+
+
 # `jaxsafe.correct` options that `sample` decides itself (the constraint set per method).
 _OWN_SOLVER_OPTIONS = ("mode",)
 
@@ -270,8 +295,10 @@ def sample(
         With the dense methods (SQP, AugLag) a short guidance budget is differentiated
         through its iterations (`diff="unrolled"`); `solver_options["diff"]` applies to
         the last correction. Guidance corrections run without the fallbacks (`polish`),
-        which serve the last, executed one; at the full budget the two are one solver
-        program, the fallbacks switched on at the last step by a traced flag. With the
+        which serve the last, executed one and run after the scan
+        (`jaxsafe.solvers.polish`; the sequential linearisation's, inside its rounds,
+        switched on at the last step by a traced flag); at the full budget guidance and
+        last corrections are one solver program. With the
         interior point and the sequential linearisation a short budget is a traced bound
         in that one program too (one compilation, the batched kernel's layout; the
         guidance derivative is the implicit one, exact where the correction converged,
@@ -376,8 +403,8 @@ def _draw(
     # guidance solve need not reach: its derivative is taken through its few iterations
     # instead (cheap at this budget); `diff` applies to the last step.
     # With the full budget at every step, guidance and last corrections differ only in
-    # the fallbacks, which then take a traced switch: one solver program in the scan,
-    # not two (the solver is most of the sampler's compile time).
+    # the fallbacks, which run after the scan (or take a traced switch): one solver
+    # program in the scan, not two (the solver is most of the sampler's compile time).
     # The interior point's batched kernel and the sequential linearisation's rounds (which
     # hold the costly predictor) take their short guidance budget as a traced bound in
     # that one program instead: an unrolled derivative would run the interior point one
@@ -392,19 +419,31 @@ def _draw(
         full = int(options.pop("max_iters", None) or options["method"].max_iters)
         options["method"] = dataclasses.replace(options["method"], max_iters=full)
     one_program = (guide_iters is None or traced_budget) and options.get("polish", True) is True
+    # The last correction's fallbacks run after the scan (`solvers.polish`): inside it their
+    # branch would be decided at every Euler step, a device round trip each on a GPU. A
+    # method whose fallbacks run inside its own iterations (the sequential linearisation)
+    # keeps them in the scan, switched on at the last step.
+    defer = (
+        mode is not None
+        and options.get("polish", True) is True
+        and options.get("diff", "implicit") == "implicit"
+        and not options["method"].model_fallbacks
+    )
+    if defer:
+        options["polish"] = False
 
     def correction(i, chunk):
         if first == last:
             return solve(chunk)
         if not one_program:
             return jax.lax.cond(i == last, solve, lambda c: solve(c, **guide), chunk)
-        switches = {"polish": i == last}
+        switches = {} if defer else {"polish": i == last}
         if traced_budget:  # the method's loop clips it to `full`
             switches["max_iters"] = jnp.where(i == last, full, int(guide_iters)).astype(jnp.int32)
         return solve(chunk, **switches)
 
     def step(carry, inputs):
-        chunk, finite = carry
+        chunk, finite, latest = carry
         i, tau = inputs
         stepped = chunk + dtau * velocity_fn(chunk, tau, obs)
         # A non-finite step is not taken: the chunk freezes at its last finite value (so
@@ -418,26 +457,44 @@ def _draw(
             ok = jnp.asarray(True)
         else:
 
-            def corrected(chunk):
+            def corrected(chunk, latest):
                 c = correction(i, chunk)
-                return c.actions, jnp.linalg.norm(c.delta), c.status.astype(jnp.int32), c.converged
+                summary = c.actions, jnp.linalg.norm(c.delta), c.status.astype(jnp.int32)
+                return (*summary, c.converged, (chunk, c) if defer else latest)
 
-            def untouched(chunk):
-                return chunk, jnp.zeros((), dtype), jnp.int32(solvers.Status.SUCCESS), True
+            def untouched(chunk, latest):
+                zero_norm = jnp.zeros((), dtype)
+                return chunk, zero_norm, jnp.int32(solvers.Status.SUCCESS), True, latest
 
             if first == 0:  # every step corrects: no branch (on a GPU, a device round trip)
-                chunk, norm, status, ok = corrected(chunk)
+                chunk, norm, status, ok, latest = corrected(chunk, latest)
             else:
-                chunk, norm, status, ok = jax.lax.cond(i >= first, corrected, untouched, chunk)
+                chunk, norm, status, ok, latest = jax.lax.cond(
+                    i >= first, corrected, untouched, chunk, latest
+                )
         outputs = (min_barrier(chunk), norm, status, jnp.asarray(ok))
         if return_trace:
             outputs = outputs + (chunk,)
-        return (chunk, finite), outputs
+        return (chunk, finite, latest), outputs
 
     finite0 = jnp.all(jnp.isfinite(x0))
-    init = (jnp.where(jnp.isfinite(x0), x0, 0.0), finite0)
+    start = jnp.where(jnp.isfinite(x0), x0, 0.0)
+    # With deferred fallbacks the carry holds the latest correction and the chunk it
+    # corrected (placeholders until the first), for `solvers.polish` after the scan.
+    latest = (start, _no_correction(start, p0, obstacles, config, predictor, mode)) if defer else ()
     steps = (jnp.arange(num_steps), taus)
-    (chunk, finite), outs = jax.lax.scan(step, init, steps)
+    (chunk, finite, latest), outs = jax.lax.scan(step, (start, finite0, latest), steps)
+    if defer:
+        before, c = latest
+        shared = {name: options[name] for name in _POLISH_OPTIONS if name in options}
+        c = solvers.polish(c, before, p0, obstacles, config, predictor, mode=mode, **shared)
+        chunk = c.actions
+        outs = (
+            outs[0].at[-1].set(min_barrier(chunk)),
+            outs[1].at[-1].set(jnp.linalg.norm(c.delta)),
+            outs[2].at[-1].set(c.status.astype(jnp.int32)),
+            outs[3].at[-1].set(c.converged),
+        ) + ((outs[4].at[-1].set(chunk),) if return_trace else ())
     brake = chunk.at[:, :3].set(0.0)
     chunk = jnp.where(finite, chunk, brake)
     status = jnp.where(finite, outs[2][-1], solvers.Status.NONFINITE_INPUT).astype(jnp.int32)

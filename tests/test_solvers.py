@@ -687,6 +687,13 @@ def test_fallbacks_converge_what_the_method_leaves(x64):
             a, p, jaxsafe.Spheres(c, r), config, predictor, method=method, polish=on
         )
 
+    @jax.jit
+    @jax.vmap
+    def later(bare, a, p, c, r):
+        # The fallbacks on their own, on the method's answer (the sampler's order).
+        obstacles = jaxsafe.Spheres(c, r)
+        return jaxsafe.solvers.polish(bare, a, p, obstacles, config, predictor, method=method)
+
     for k in (2, 3):
         b = _batch([i for i in instances if i["radii"].shape[0] == k], jnp.float64)
         n = b["actions"].shape[0]
@@ -698,6 +705,8 @@ def test_fallbacks_converge_what_the_method_leaves(x64):
         assert np.all(status != Status.INFEASIBLE)
         assert np.mean(status == Status.SUCCESS) >= 0.75
         assert float(np.max(polished.max_violation)) <= 1e-7
+        for got, want in zip(later(bare, *args), polished, strict=True):
+            np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
         # Converged lanes are untouched by the fallbacks.
         done = bare_status == Status.SUCCESS
         np.testing.assert_array_equal(

@@ -10,13 +10,14 @@
   linearized sequential linearisation of a costly predictor (an MJX rollout), each
              round's model solved by a dense method
   api        `correct`: validation, the choice of method ("auto": by the predictor's
-             structure), sanitising, implicit differentiation, statuses
+             structure), sanitising, implicit differentiation, statuses; `polish`:
+             the fallbacks alone, on a correction made without them
 
 Each algorithm has its typed options (`SQP`, `AugLag`, `Interior`, `Linearized`), passed
 as `method=`; docs/solvers.md compares them and says why "auto" picks what it picks.
 """
 
-from jaxsafe.solvers.api import DEFAULT_METHOD, METHODS, correct, resolve_method
+from jaxsafe.solvers.api import DEFAULT_METHOD, METHODS, correct, polish, resolve_method
 from jaxsafe.solvers.auglag import AugLag
 from jaxsafe.solvers.interior import Interior
 from jaxsafe.solvers.linearized import Linearized, LinearizedPredictor
@@ -25,6 +26,7 @@ from jaxsafe.solvers.sqp import SQP
 
 __all__ = [
     "correct",
+    "polish",
     "Correction",
     "Status",
     "SQP",

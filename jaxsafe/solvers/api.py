@@ -21,7 +21,7 @@ from jaxsafe.dynamics.protocol import AffinePredictor, compiler_options, is_cost
 from jaxsafe.solvers import _implicit, auglag, interior, linearized, problem, sqp
 from jaxsafe.solvers.problem import Correction, Status
 
-__all__ = ["correct", "resolve_method", "METHODS", "DEFAULT_METHOD"]
+__all__ = ["correct", "polish", "resolve_method", "METHODS", "DEFAULT_METHOD"]
 
 METHODS = ("auto", "sqp", "auglag", "interior", "linearized")
 DEFAULT_METHOD = "auto"
@@ -243,7 +243,7 @@ def _solve_at_full_precision(
     # Lagrangian get one linearisation at the start, for their cold multipliers and SQP's
     # regulariser.
     reg = jnp.zeros((), dtype)
-    dense_start = opts.method.dense_start
+    dense_start = opts.method.dense_start and not opts.resume
     if dense_start:
         g_start, jac0 = problem.linearize(prob, predictor_s, opts.mode, delta0)
         reg = _regulariser(jac0, reg_rel)
@@ -285,7 +285,9 @@ def _solve_at_full_precision(
         pick = lambda new, old: jnp.where(better, new, old)  # noqa: E731
         return pick(d2, delta), pick(l2, lam), iters + it2, pick(v2, viol), pick(k2, kkt)
 
-    def primary(p, pred, z0, reg, on, limit):
+    def primary(p, pred, z0, reg, on, limit, measured):
+        if opts.resume:  # the start is the method's outcome, with its measures
+            return (z0[0], z0[1], measured[0].astype(jnp.int32), *measured[1:])
         # A traced budget (a float here, as the switch) reaches the method's loop.
         extra = {} if limit is None else {"budget": limit.astype(jnp.int32)}
         if on_model:  # its fallbacks run inside, on its model: they take the switch
@@ -373,18 +375,29 @@ def _solve_at_full_precision(
     def run(z0, *args):
         p = problem.Problem(*args[:-1])
         pred = rebuild(p.predictor_leaves)
-        reg, on, limit = args[-1]
-        out = primary(p, pred, z0, reg, on if opts.polish else jnp.zeros_like(on), limit)
+        reg, on, limit, measured = args[-1]
+        out = primary(p, pred, z0, reg, on if opts.polish else jnp.zeros_like(on), limit, measured)
         if opts.polish and opts.diff != "unrolled":
             out = fallback(on > 0, tuple(out), tuple(args[:-1]))
         return out[:2], out[2:]
 
     # The forward solve's own data after the problem's: SQP's regulariser, the traced
-    # switch of the fallbacks (1: run them where needed) and the traced budget if any
-    # (floats, so that the implicit derivative's cotangents stay plain zeros).
+    # switch of the fallbacks (1: run them where needed), the traced budget if any
+    # (floats, so that the implicit derivative's cotangents stay plain zeros) and, when
+    # resuming, the start's iterations and measures (a chunk whose input is not finite
+    # counts as settled: its outcome is replaced below, as the method's would be).
     on = jnp.ones((), dtype) if polish_on is None else jnp.asarray(polish_on, dtype)
     limit = None if budget is None else jax.lax.stop_gradient(jnp.asarray(budget, dtype))
-    args = tuple(prob) + ((reg, jax.lax.stop_gradient(on), limit),)
+    measured = None
+    if opts.resume:
+        measured = jax.lax.stop_gradient(
+            (
+                init.iterations.astype(dtype),
+                jnp.where(finite, init.max_violation, 0.0).astype(dtype),
+                jnp.where(finite, init.kkt_residual, 0.0).astype(dtype),
+            )
+        )
+    args = tuple(prob) + ((reg, jax.lax.stop_gradient(on), limit, measured),)
     z0 = (delta0, lam0)
     if opts.diff == "implicit":
         # Positional array pytrees only: jaxopt would trace keyword defaults.
@@ -545,6 +558,66 @@ def correct(
       ValueError: for malformed concrete input (checked eagerly; traced values pass).
     """
     _validate(actions, p0, obstacles, config, predictor, mode, diff, action_bound, init)
+    return _correct(
+        actions, p0, obstacles, config, predictor, mode, method, max_iters, init,
+        action_bound, diff, polish, tol, feas_tol, resume=False,
+    )  # fmt: skip
+
+
+def polish(
+    correction: Correction,
+    actions: jax.Array,
+    p0: Any,
+    obstacles: geometry.Spheres,
+    config: barriers.SafetyConfig,
+    predictor: Callable[[jax.Array, Any], jax.Array],
+    *,
+    mode: str = "trajectory",
+    method: Any = DEFAULT_METHOD,
+    action_bound: Any = None,
+    tol: float | None = None,
+    feas_tol: float | None = None,
+) -> Correction:
+    """`correct`'s fallbacks on a correction that `correct(..., polish=False)` returned.
+
+    `polish(correct(a, ..., polish=False), a, ...)` is `correct(a, ..., polish=True)`:
+    the method's run and its fallbacks, in two places of a program. The sampler corrects
+    every Euler step without the fallbacks inside its scan and polishes the executed
+    (last) correction after it, so the branch that skips them is decided once per call
+    instead of once per step (on a GPU, each decision is a device round trip). Chunks
+    that `correction` has converged are returned as they are. Differentiable by the
+    implicit function theorem at the answer, as `correct`.
+
+    Args:
+      correction: `correct`'s answer for exactly this problem (the arguments below, with
+        the same `mode`, `method`, `action_bound` and tolerances).
+      actions, p0, obstacles, config, predictor, mode, method, action_bound, tol,
+        feas_tol: as for `correct`.
+    Returns:
+      A `Correction`; `iterations` counts the method's and the fallbacks' together.
+    Raises:
+      ValueError: for malformed concrete input, or a method whose fallbacks run inside
+        its own iterations (the sequential linearisation: give it `polish=True`).
+    """
+    if not isinstance(correction, Correction):
+        raise ValueError(f"correction must be a Correction; got {type(correction).__name__}")
+    _validate(actions, p0, obstacles, config, predictor, mode, "implicit", action_bound, correction)
+    if resolve_method(method, predictor).model_fallbacks:
+        raise ValueError(
+            f"method {resolve_method(method, predictor).name!r} runs its fallbacks inside its "
+            "own iterations; call correct(..., polish=True) instead of polish"
+        )
+    return _correct(
+        actions, p0, obstacles, config, predictor, mode, method, None, correction,
+        action_bound, "implicit", True, tol, feas_tol, resume=True,
+    )  # fmt: skip
+
+
+def _correct(
+    actions, p0, obstacles, config, predictor, mode, method, max_iters, init, action_bound,
+    diff, polish, tol, feas_tol, resume,
+):  # fmt: skip
+    """`correct` and `polish` after their checks."""
     options = resolve_method(method, predictor)
     budget = None
     if isinstance(max_iters, (jax.Array, np.ndarray)):
@@ -563,6 +636,7 @@ def correct(
         polish=bool(polish),
         tol=tol,
         feas_tol=feas_tol,
+        resume=resume,
     )
     bound = None
     if action_bound is not None:

@@ -142,7 +142,9 @@ class Settings(NamedTuple):
     mode: "trajectory" or "single_step"; method: the algorithm's options object
     (`SQP`, `AugLag` or `Interior`) with its defaults resolved; max_iters: its budget;
     diff: "implicit" or "unrolled"; has_bound: action bounds given; polish: run the
-    fallbacks; tol, feas_tol: the KKT and feasibility tolerances (None: by dtype).
+    fallbacks; tol, feas_tol: the KKT and feasibility tolerances (None: by dtype);
+    resume: the method's outcome is the given start's (a correction of this very
+    problem, `jaxsafe.solvers.polish`), so only the fallbacks run.
     """
 
     mode: str
@@ -153,6 +155,7 @@ class Settings(NamedTuple):
     polish: bool
     tol: float | None
     feas_tol: float | None
+    resume: bool = False
 
 
 class Problem(NamedTuple):
