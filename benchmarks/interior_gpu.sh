@@ -21,9 +21,12 @@
 #   fallbacks  The sampler at batch 1 and 8192 with and without the executed correction's
 #            fallbacks (SHAPE), in that order: what the fallback pass costs a batch.
 #   profile  sampler_profile.py at batch 1: each program's device work from a trace (the
-#            fused kernel's share, the XLA kernels around it, the waits); then the same
-#            with while loops and conditionals in XLA's command buffers (CUDA graphs), so
-#            that a branch's predicate need not travel to the host.
+#            fused kernel's share, the XLA kernels around it, the waits), with XLA's
+#            default command buffers (no loops or branches in CUDA graphs, where the
+#            kernels show in the trace); then its walls with the library's
+#            (`jaxsafe.configure_gpu`: loops and branches in the graphs).
+#   graphs   The sampler at batch 1 and 8192 with XLA's default command buffers, against
+#            the default step's with `jaxsafe.configure_gpu`'s.
 #   unroll   The sampler at batch 1 and 8192 for each of UNROLL_SHAPES (default 1x1x1x1
 #            1x1x8x1 1x1x8x2: rows x warps x row trips x point trips per compiled trip).
 set -u
@@ -88,7 +91,7 @@ guide() {
   return "${PIPESTATUS[0]}"
 }
 default() {
-  timeout "$(cap 140)" python3 benchmarks/sampler_throughput.py --batch-sizes 1 8192 \
+  timeout "$(cap 220)" python3 benchmarks/sampler_throughput.py --batch-sizes 1 8192 \
     --methods none trajectory --fields mlp_4x512 $(shape_arg) --tag gpu_fused \
     --out "$out" 2>&1 | grep "^| mlp" | tail -3
   return "${PIPESTATUS[0]}"
@@ -103,19 +106,28 @@ fallbacks() {
   for mode in on off; do
     local flag=""
     [ "$mode" = off ] && flag="--no-fallbacks"
-    timeout "$(cap 110)" python3 benchmarks/sampler_throughput.py --batch-sizes 1 8192 \
+    timeout "$(cap 160)" python3 benchmarks/sampler_throughput.py --batch-sizes 1 8192 \
       --methods trajectory --fields mlp_4x512 $flag $(shape_arg) \
       --tag gpu_fallbacks_$mode --out "$out" 2>&1 | grep "^| mlp" | tail -2
   done
   return "${PIPESTATUS[0]}"
 }
+# XLA's default command types: those of jaxsafe.configure_gpu less its loops and branches.
+XLA_DEFAULT_GRAPHS="--xla_gpu_enable_command_buffer=-WHILE,-CONDITIONAL"
 profile() {
-  timeout "$(cap 200)" python3 benchmarks/sampler_profile.py $(shape_arg) --tag gpu_1 \
+  XLA_FLAGS="${XLA_FLAGS:-} $XLA_DEFAULT_GRAPHS" timeout "$(cap 200)" \
+    python3 benchmarks/sampler_profile.py $(shape_arg) --tag gpu_1 \
     --out "$out" 2>&1 | grep "ms per call" | tail -3
-  local graphs=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL
-  XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=$graphs" timeout "$(cap 200)" \
-    python3 benchmarks/sampler_profile.py $(shape_arg) --tag gpu_1_graphs \
-    --programs trajectory trajectory_no_fallbacks --out "$out" 2>&1 | grep "ms per call" | tail -2
+  timeout "$(cap 200)" python3 benchmarks/sampler_profile.py $(shape_arg) \
+    --tag gpu_1_graphs --programs trajectory trajectory_no_fallbacks --out "$out" 2>&1 \
+    | grep "ms per call" | tail -2
+  return "${PIPESTATUS[0]}"
+}
+graphs() {
+  XLA_FLAGS="${XLA_FLAGS:-} $XLA_DEFAULT_GRAPHS" timeout "$(cap 170)" \
+    python3 benchmarks/sampler_throughput.py --batch-sizes 1 8192 --methods trajectory \
+    --fields mlp_4x512 $(shape_arg) --tag gpu_xla_default_graphs --out "$out" 2>&1 \
+    | grep "^| mlp" | tail -2
   return "${PIPESTATUS[0]}"
 }
 unroll() {

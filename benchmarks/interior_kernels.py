@@ -125,7 +125,9 @@ def main(argv=None):
     parser.add_argument("--out", default=None, help="output stem (default: results/..._<backend>)")
     parser.add_argument("--note", default="")
     args = parser.parse_args(argv)
+    import jaxsafe
 
+    jaxsafe.configure_gpu()  # loops and branches in CUDA graphs (docs/solvers.md)
     import jax
 
     backend = jax.default_backend()

@@ -278,7 +278,9 @@ def main(argv=None):
         "--no-polish", action="store_true", help="also measure without the fallbacks"
     )
     args = parser.parse_args(argv)
+    import jaxsafe
 
+    jaxsafe.configure_gpu()  # loops and branches in CUDA graphs (docs/solvers.md)
     import jax
 
     if args.dtype == "float64":

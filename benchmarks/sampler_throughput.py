@@ -36,6 +36,7 @@ from _common import RESULTS, add_fused_shape_argument, set_fused_shape, write_re
 import jaxsafe  # noqa: E402
 
 jaxsafe.configure_cpu()  # XLA's CPU flags, before JAX starts (docs/cpu.md)
+jaxsafe.configure_gpu()  # loops and branches in CUDA graphs (docs/solvers.md)
 
 from jaxsafe import policies  # noqa: E402
 

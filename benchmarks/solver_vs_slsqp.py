@@ -324,6 +324,9 @@ def main(argv=None):
     )
     add_fused_shape_argument(parser)
     args = parser.parse_args(argv)
+    import jaxsafe
+
+    jaxsafe.configure_gpu()  # loops and branches in CUDA graphs (docs/solvers.md)
     if args.host_devices > 1:
         # Must be set before jax starts its backend.
         os.environ["XLA_FLAGS"] = (

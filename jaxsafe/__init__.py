@@ -3,7 +3,7 @@
 The public API; see README.md for a tour and DESIGN notes in the module docstrings.
 """
 
-from jaxsafe._xla_flags import configure_cpu, mjx_compiler_options
+from jaxsafe._xla_flags import configure_cpu, configure_gpu, mjx_compiler_options
 from jaxsafe.barriers import (
     ArmTrajectory,
     SafetyConfig,
@@ -26,6 +26,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "configure_cpu",
+    "configure_gpu",
     "mjx_compiler_options",
     "SafetyConfig",
     "Spheres",

@@ -1,4 +1,5 @@
-"""XLA's CPU flags for jaxsafe's workloads, set only when asked (`jaxsafe.configure_cpu`).
+"""XLA's flags for jaxsafe's workloads, set only when asked (`jaxsafe.configure_cpu`,
+`jaxsafe.configure_gpu`).
 
 Importing jaxsafe never changes the process: no module sets `XLA_FLAGS` or the CPU affinity
 on import. The CLI and the benchmark scripts call `configure_cpu()` before JAX starts, and
@@ -43,7 +44,9 @@ __all__ = [
     "CPU_FAST_MATH_FLAGS",
     "EIGEN_SINGLE_THREAD_FLAG",
     "CLASSIC_EMITTERS_FLAG",
+    "GPU_GRAPH_CONTROL_FLOW_FLAG",
     "configure_cpu",
+    "configure_gpu",
     "mjx_compiler_options",
     "xla_knows",
     "enable_cpu_fast_math",
@@ -57,6 +60,8 @@ CPU_FAST_MATH_FLAGS = (
 )
 EIGEN_SINGLE_THREAD_FLAG = "--xla_cpu_multi_thread_eigen=false"
 CLASSIC_EMITTERS_FLAG = "--xla_cpu_use_fusion_emitters=false"
+# XLA's default command types (a leading + on each adds to them) plus loops and branches.
+GPU_GRAPH_CONTROL_FLOW_FLAG = "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"
 
 
 def backend_initialised() -> bool:
@@ -141,6 +146,46 @@ def configure_cpu(
         )
         return False
     os.environ["XLA_FLAGS"] = " ".join([*current.split(), *missing])
+    return True
+
+
+def configure_gpu(*, graph_control_flow: bool = True) -> bool:
+    """Sets XLA's GPU flags for jaxsafe before JAX starts: while loops and conditionals
+    inside XLA's command buffers (CUDA graphs).
+
+    XLA's default command buffers hold fusions and library calls but no control flow, so
+    every `lax.while_loop` or `lax.cond` whose body holds a loop sends its predicate to the
+    host and launches the next kernels from there: the solver's fallbacks, gated by one
+    such branch per call, then cost a device round trip each. With loops and branches in
+    the graph the predicate stays on the device (docs/solvers.md has the measurements:
+    the batch-1 sampler on an H100). Inert on CPUs.
+
+    Call it before any JAX computation. A `--xla_gpu_enable_command_buffer` the user
+    already put in `XLA_FLAGS` wins.
+
+    Args:
+      graph_control_flow: add `--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL`
+        (XLA's default command types plus these two) where the installed XLA knows the
+        flag.
+    Returns:
+      True if `XLA_FLAGS` was changed now. Once JAX has started a backend the flags can no
+      longer take effect: then it warns (RuntimeWarning), changes nothing, returns False.
+    """
+    if not graph_control_flow or not xla_knows(GPU_GRAPH_CONTROL_FLOW_FLAG):
+        return False
+    current = os.environ.get("XLA_FLAGS", "")
+    if _flag_name(GPU_GRAPH_CONTROL_FLOW_FLAG) in {_flag_name(f) for f in current.split()}:
+        return False
+    if backend_initialised():
+        warnings.warn(
+            "jaxsafe.configure_gpu: JAX's backend has already started, so XLA's GPU flags "
+            "can no longer change; nothing was set. Call it before any JAX computation, or "
+            f'export XLA_FLAGS="{GPU_GRAPH_CONTROL_FLOW_FLAG}".',
+            RuntimeWarning,
+            stacklevel=2,
+        )
+        return False
+    os.environ["XLA_FLAGS"] = " ".join([*current.split(), GPU_GRAPH_CONTROL_FLOW_FLAG])
     return True
 
 

@@ -11,9 +11,10 @@ jaxsafe bench     SafeLIBERO-MJX: the paper's Table 1 on the 32 MJX tabletop sce
 jaxsafe train     collect obstacle-unaware expert demonstrations in MJX and train the
                   tabletop flow-matching policy (npz + json checkpoint)
 
-Every command sets XLA's CPU flags before JAX starts (`jaxsafe.configure_cpu`: fast math,
-Eigen's single-threaded pool; flags already in XLA_FLAGS win). Nothing pins the process to
-a CPU core unless asked (`jaxsafe train --one-core`).
+Every command sets XLA's flags before JAX starts (`jaxsafe.configure_cpu`: fast math,
+Eigen's single-threaded pool; `jaxsafe.configure_gpu`: loops and branches in CUDA graphs;
+flags already in XLA_FLAGS win). Nothing pins the process to a CPU core unless asked
+(`jaxsafe train --one-core`).
 """
 
 from __future__ import annotations
@@ -141,11 +142,12 @@ def _serial_cpu() -> str:
     return f"XLA on CPU core {core} only (without --one-core it uses every core)"
 
 
-def _configure_cpu() -> None:
-    """XLA's CPU flags for every command, before JAX starts (no CPU pinning)."""
+def _configure_xla() -> None:
+    """XLA's CPU and GPU flags for every command, before JAX starts (no CPU pinning)."""
     from jaxsafe import _xla_flags
 
     _xla_flags.configure_cpu()
+    _xla_flags.configure_gpu()
 
 
 def _train(args) -> None:
@@ -220,7 +222,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     # The earlier opt-out of the pinning, now the default: accepted and ignored.
     train.add_argument("--all-cores", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    _configure_cpu()
+    _configure_xla()
     if args.command == "demo":
         if args.episodes < 1:
             parser.error("--episodes must be >= 1")

@@ -303,6 +303,47 @@ def test_configure_cpu_sets_flags_before_jax_starts_and_warns_after():
     assert len(got["warned"]) == 1 and "already started" in got["warned"][0]
 
 
+_CONFIGURE_GPU = textwrap.dedent(
+    """
+    import json, os, warnings
+    import jaxsafe
+    first = jaxsafe.configure_gpu()
+    flags = os.environ.get("XLA_FLAGS")
+    again = jaxsafe.configure_gpu()  # already there: no change
+    import jax.numpy as jnp
+    value = float((jnp.ones(2) + 1).sum())  # XLA parsed the flag (it aborts on a bad one)
+    os.environ.pop("XLA_FLAGS")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        late = jaxsafe.configure_gpu()
+    print(json.dumps({"first": first, "flags": flags, "again": again, "value": value,
+                      "late": late, "warned": [str(w.message) for w in caught]}))
+    """
+)
+
+
+@pytest.mark.parametrize("user_flags", [None, "--xla_gpu_enable_command_buffer="])
+def test_configure_gpu_adds_graph_control_flow_unless_the_user_chose(user_flags):
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["JAX_PLATFORMS"] = "cpu"
+    if user_flags is not None:
+        env["XLA_FLAGS"] = user_flags
+    out = subprocess.run(
+        [sys.executable, "-c", _CONFIGURE_GPU], env=env, capture_output=True, text=True,
+        timeout=300,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert got["value"] == 4.0 and got["again"] is False and got["late"] is False
+    if user_flags is None:
+        assert _xla_flags.xla_knows(_xla_flags.GPU_GRAPH_CONTROL_FLOW_FLAG)
+        assert got["first"] is True
+        assert got["flags"].split() == [_xla_flags.GPU_GRAPH_CONTROL_FLOW_FLAG]
+        assert len(got["warned"]) == 1 and "already started" in got["warned"][0]
+    else:  # the user's command types win
+        assert got["first"] is False and got["flags"] == user_flags
+
+
 def test_xla_knows_the_flags_of_the_installed_xla():
     # Flags jaxsafe sets are in the installed XLA's flag table; a made-up one is not (so
     # configure_cpu would leave it out instead of making XLA abort at start-up).
