@@ -81,6 +81,24 @@ def _agree(fused, xla):
     np.testing.assert_allclose(fused.max_violation, xla.max_violation, atol=1e-9)
 
 
+def _dense_measures(args, res, mode, action_bound):
+    """The violation and KKT residual of `res`'s answers by the dense linearisation
+    (`jaxsafe.solvers.api._measures`, the measures of the methods that do not measure
+    themselves)."""
+    from jaxsafe.solvers import api, problem
+
+    predictor = jaxsafe.SingleIntegrator()
+    leaves, _ = api._partition(predictor)
+
+    def one(a, p, c, r, gamma, d_safe, delta, lam):
+        config = jaxsafe.SafetyConfig(gamma=gamma, d_safe=d_safe)
+        bound = jnp.asarray(action_bound, a.dtype)
+        prob = problem.Problem(a, p, jaxsafe.Spheres(c, r), config, leaves, bound)
+        return api._measures(prob, predictor, mode, delta, lam.reshape(-1))
+
+    return jax.jit(jax.vmap(one))(*args, res.delta, res.multipliers)
+
+
 def test_fused_kernel_takes_the_xla_kernels_iterates_and_keeps_lanes_apart(x64):
     # The chain over the whole chunk, with the box rows. 48 chunks: a block of 32 lanes and
     # one of 16 padded with 16 copies of the batch's first chunk.
@@ -88,6 +106,26 @@ def test_fused_kernel_takes_the_xla_kernels_iterates_and_keeps_lanes_apart(x64):
     fused_solve = _solver("pallas", "trajectory", 1.5, args)
     fused = fused_solve(*args)
     _agree(fused, _solver("xla", "trajectory", 1.5, args)(*args))
+
+    # The kernel reports its own test's measures at its answer: those of the dense
+    # linearisation at the same point, up to the order of float64 sums (terms O(1), tens
+    # of them: 1e-13), far below the float64 KKT tolerance of 1e-7. At the answers and
+    # after 2 iterations, where the residual (complementarity above all) is far from zero.
+    def two_iterations(a, p, c, r, gamma, d_safe):
+        config = jaxsafe.SafetyConfig(gamma=gamma, d_safe=d_safe)
+        predictor, method = jaxsafe.SingleIntegrator(), interior.Interior(kernel="pallas")
+        obstacles = jaxsafe.Spheres(c, r)
+        return jaxsafe.correct(
+            a, p, obstacles, config, predictor, method=method, max_iters=2, action_bound=1.5,
+            polish=False,
+        )  # fmt: skip
+
+    short = jax.jit(jax.vmap(two_iterations))(*args)
+    for res in (fused, short):
+        viol, kkt = _dense_measures(args, res, "trajectory", 1.5)
+        np.testing.assert_allclose(res.max_violation, viol, atol=1e-12, rtol=0)
+        np.testing.assert_allclose(res.kkt_residual, kkt, atol=1e-12, rtol=0)
+    assert float(np.median(kkt)) > 1e-6  # short: far from done, far above 1e-12
     # Each lane's iterates are its own: permuted chunks (so other blocks, other
     # neighbours and other padding) give the permuted answers, bit for bit.
     perm = np.random.default_rng(0).permutation(48)

@@ -784,7 +784,7 @@ def _solve_lanes(
         step_of = interior_fused.Step(
             _TAU, _SIGMA_MAX_F32, _GAUSS_NEWTON_ITERS, _mu_min(dtype), _chol3_inv
         )
-        y, s_cbf, lam_cbf, iterations = interior_fused.iterate(
+        y, s_cbf, lam_cbf, iterations, viol, res = interior_fused.iterate(
             st,
             opts.max_iters,
             step_of,
@@ -795,9 +795,9 @@ def _solve_lanes(
             limit,
             interpret=jax.default_backend() != "gpu",
         )
-    else:
-        state = staged(ch, state, limit, () if st.unrolled else _compaction_sizes(num))
-        y, s_cbf, lam_cbf, iterations = state.y, state.s[0], state.lam[0], state.iterations
+        return _diff(y), _active(lam_cbf, s_cbf) / cbar, iterations, viol, res
+    state = staged(ch, state, limit, () if st.unrolled else _compaction_sizes(num))
+    y, s_cbf, lam_cbf, iterations = state.y, state.s[0], state.lam[0], state.iterations
     lam_c = _active(lam_cbf, s_cbf)
     g, a, _ = _derivatives(ch, st, y, lanes, curvature=False)
     viol, res = make_step(ch)[1](y, lam_c, g, a)

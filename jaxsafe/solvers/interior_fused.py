@@ -140,7 +140,15 @@ def _scratch_rows(st):
 
 
 def _output_rows(st):
-    return _Rows([("y", (3, st.h)), ("s_cbf", (st.hc * st.k,)), ("lam_cbf", (st.hc * st.k,))])
+    return _Rows(
+        [
+            ("y", (3, st.h)),
+            ("s_cbf", (st.hc * st.k,)),
+            ("lam_cbf", (st.hc * st.k,)),
+            ("viol", ()),
+            ("res", ()),
+        ]
+    )
 
 
 def _fori(lo, hi, body, init=0, unroll=1):
@@ -288,8 +296,9 @@ def _make_kernel(st, max_iters, step_of, dtype):
                 over_points(h, box)
 
         def test():
-            """`interior`'s test at (y, s, lam): violation <= feas_tol and KKT residual <=
-            tol, with the multipliers of the rows whose slack is below them."""
+            """`interior`'s measures at (y, s, lam), for its test (violation <= feas_tol and
+            KKT residual <= tol): the violation and the residual, with the multipliers of
+            the rows whose slack is below them."""
 
             def lam_c(r):
                 lv, sv = get("lam", r), get("s", r)
@@ -327,8 +336,7 @@ def _make_kernel(st, max_iters, step_of, dtype):
 
             viol, comp = over_rows(rows, (zero, zero))
             size = 1.0 + biggest
-            res = jnp.maximum(stat / size, comp / (size * size))
-            return (viol <= feas_tol) & (res <= tol)
+            return viol, jnp.maximum(stat / size, comp / (size * size))
 
         def reset(c, total):
             """Slack reset, the barrier weights sigma, r_p = g - s; sums s * lam."""
@@ -576,22 +584,24 @@ def _make_kernel(st, max_iters, step_of, dtype):
             return alpha_p, alpha_d, fin
 
         def live(carry):
-            _, done, k_lane = carry
+            _, done, k_lane = carry[:3]
             return ~done & (k_lane < limit)
 
         def measure(carry):
-            """The derivatives at the state (into the scratch, for the next step) and its
-            test: a running lane that passes stops at its step count."""
+            """The derivatives at the state (into the scratch, for the next step), its
+            measures and its test: a running lane that passes stops at its step count.
+            A stopped lane's state, measured again, gives the same measures."""
             derivatives()
-            passed = test() & live(carry)
-            iterations, done, k_lane = carry
-            return jnp.where(passed, k_lane, iterations), done | passed, k_lane
+            viol, res = test()
+            passed = (viol <= feas_tol) & (res <= tol) & live(carry)
+            iterations, done, k_lane = carry[:3]
+            return jnp.where(passed, k_lane, iterations), done | passed, k_lane, viol, res
 
         def advance(carry):
             # Every live lane has failed the test at its state (`measure`): it moves. The
             # test at the new state comes after the move, so a lane's last (passing) test
             # costs no direction.
-            iterations, done, k_lane = carry
+            iterations, done, k_lane = carry[:3]
             moved = live(carry)
             alpha_p, alpha_d, fin = step(k_lane)
             write = moved & fin
@@ -624,11 +634,13 @@ def _make_kernel(st, max_iters, step_of, dtype):
             for j in range(h):
                 put("y", (i, j), xin("y", i, j))
         zero_i = jnp.zeros_like(limit)
-        iterations, _, _ = jax.lax.while_loop(
+        iterations, _, _, viol, res = jax.lax.while_loop(
             lambda cr: jnp.max(jnp.where(live(cr), 1, 0)) > 0,
             advance,
-            measure((limit, zero_i > 0, zero_i)),
+            measure((limit, zero_i > 0, zero_i, zero, zero)),
         )
+        out_ref[outs.index("viol"), :] = viol
+        out_ref[outs.index("res"), :] = res
         for i in range(3):
             for j in range(h):
                 out_ref[outs.index("y", i, j), :] = get("y", i, j)
@@ -658,8 +670,10 @@ def iterate(st, max_iters, step_of, ch, y, s, lam, limit, interpret=False):
       limit: (*L) int, each lane's iteration bound (at most max_iters).
       interpret: run the kernel in Pallas's interpreter (any backend; for tests).
     Returns:
-      y (3, H, *L), the chain rows' slacks and multipliers (Hc, K, *L), and the iteration
-      at which each lane's test passed ((*L) int; its budget where it never did).
+      y (3, H, *L), the chain rows' slacks and multipliers (Hc, K, *L), the iteration at
+      which each lane's test passed ((*L) int; its budget where it never did), and the
+      violation and KKT residual at the answer ((*L) each: the kernel's own test's, so
+      that no measuring kernels follow it).
     """
     lanes = ch.wp.shape
     dtype = y.dtype
@@ -715,4 +729,6 @@ def iterate(st, max_iters, step_of, ch, y, s, lam, limit, interpret=False):
         unpack("s_cbf", (hck,)).reshape((st.hc, st.k) + lanes),
         unpack("lam_cbf", (hck,)).reshape((st.hc, st.k) + lanes),
         iterations[0, :num].reshape(lanes),
+        unpack("viol", ()),
+        unpack("res", ()),
     )
