@@ -705,8 +705,9 @@ def test_fallbacks_converge_what_the_method_leaves(x64):
         assert np.all(status != Status.INFEASIBLE)
         assert np.mean(status == Status.SUCCESS) >= 0.75
         assert float(np.max(polished.max_violation)) <= 1e-7
-        for got, want in zip(later(bare, *args), polished, strict=True):
-            np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+        if k == 2:  # one K: the check compiles the whole chain again
+            for got, want in zip(later(bare, *args), polished, strict=True):
+                np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
         # Converged lanes are untouched by the fallbacks.
         done = bare_status == Status.SUCCESS
         np.testing.assert_array_equal(
