@@ -16,7 +16,7 @@ constraints to action units (ghat, and its multipliers, are O(1) for the paper's
 One iteration (a primal-dual Newton step on  grad f - J^T lam = 0,  ghat - s = 0,
 s * lam = mu): factor  T + J^T diag(lam / s) J - sum lam grad^2 ghat  once, solve for the
 affine direction (mu = 0), set mu = (mu_aff / mu)^3 mean(s * lam) (Mehrotra's centring,
-floored at 1e-7 in float32), solve again for the corrected direction, and take the
+floored at 1e-8 in float32), solve again for the corrected direction, and take the
 fraction-to-boundary steps (s, lam > 0; separate primal and dual lengths). The Lagrangian
 curvature is kept where the Newton matrix stays positive definite (its Cholesky is
 finite) and dropped (a Gauss-Newton step, always positive definite) where not; a cold
