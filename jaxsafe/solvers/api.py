@@ -549,7 +549,9 @@ def correct(
         towards zero motion. Only with diff="implicit". A Python bool is static (False
         compiles no fallbacks); a boolean scalar array is traced: the fallbacks are
         compiled and run only where it is true, so that solves which differ only in it
-        share one program (the sampler's guidance and last corrections).
+        share one program (the sampler's guidance and last corrections with the
+        sequential linearisation). `jaxsafe.solvers.polish` runs them later, on a
+        correction made without them.
       tol: KKT tolerance for `converged` (1e-7 float64, 1e-4 float32 by default).
       feas_tol: feasibility tolerance, metres (1e-7 float64, 1e-5 float32 by default).
     Returns:
