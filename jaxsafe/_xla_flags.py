@@ -131,6 +131,13 @@ def configure_cpu(
         wanted.append(EIGEN_SINGLE_THREAD_FLAG)
     if classic_emitters and xla_knows(CLASSIC_EMITTERS_FLAG):
         wanted.append(CLASSIC_EMITTERS_FLAG)
+    return _append_flags(wanted, "configure_cpu", "CPU")
+
+
+def _append_flags(wanted: list[str], caller: str, kind: str) -> bool:
+    """Appends to `XLA_FLAGS` the flags of `wanted` whose names it lacks (the user's own
+    win), unless JAX has started a backend (then warns as `jaxsafe.<caller>` and changes
+    nothing). Returns True if `XLA_FLAGS` changed."""
     current = os.environ.get("XLA_FLAGS", "")
     present = {_flag_name(f) for f in current.split()}
     missing = [f for f in wanted if _flag_name(f) not in present]
@@ -138,11 +145,11 @@ def configure_cpu(
         return False
     if backend_initialised():
         warnings.warn(
-            "jaxsafe.configure_cpu: JAX's backend has already started, so XLA's CPU flags "
+            f"jaxsafe.{caller}: JAX's backend has already started, so XLA's {kind} flags "
             f"can no longer change; nothing was set. Call it before any JAX computation, or "
             f'export XLA_FLAGS="{" ".join(wanted)}".',
             RuntimeWarning,
-            stacklevel=2,
+            stacklevel=3,
         )
         return False
     os.environ["XLA_FLAGS"] = " ".join([*current.split(), *missing])
@@ -173,20 +180,7 @@ def configure_gpu(*, graph_control_flow: bool = True) -> bool:
     """
     if not graph_control_flow or not xla_knows(GPU_GRAPH_CONTROL_FLOW_FLAG):
         return False
-    current = os.environ.get("XLA_FLAGS", "")
-    if _flag_name(GPU_GRAPH_CONTROL_FLOW_FLAG) in {_flag_name(f) for f in current.split()}:
-        return False
-    if backend_initialised():
-        warnings.warn(
-            "jaxsafe.configure_gpu: JAX's backend has already started, so XLA's GPU flags "
-            "can no longer change; nothing was set. Call it before any JAX computation, or "
-            f'export XLA_FLAGS="{GPU_GRAPH_CONTROL_FLOW_FLAG}".',
-            RuntimeWarning,
-            stacklevel=2,
-        )
-        return False
-    os.environ["XLA_FLAGS"] = " ".join([*current.split(), GPU_GRAPH_CONTROL_FLOW_FLAG])
-    return True
+    return _append_flags([GPU_GRAPH_CONTROL_FLOW_FLAG], "configure_gpu", "GPU")
 
 
 def mjx_compiler_options(platform: str | None = None) -> dict[str, bool]:

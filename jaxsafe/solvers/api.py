@@ -366,9 +366,10 @@ def _solve_at_full_precision(
         return restore_stage(need & (out[3] > feas_tol), out, prob_args)
 
     def fallback(on, out, prob_args):
-        # One branch for the whole chain: where no chunk of the batch needs it (every
-        # Euler step but the last in the sampler, and most batches), its stages cost one
-        # predicate instead of one each (on a GPU every predicate is a device round trip).
+        # One branch for the whole chain: where no chunk of the batch needs it (most
+        # batches, and the sequential linearisation's guidance steps in the sampler, off
+        # by its traced switch), its stages cost one predicate instead of one each (on a
+        # GPU every predicate is a device round trip).
         need = on & ~settled(out)
         return jax.lax.cond(problem.any_lane(need), chain, lambda n, o, a: o, need, out, prob_args)
 
@@ -604,10 +605,11 @@ def polish(
     if not isinstance(correction, Correction):
         raise ValueError(f"correction must be a Correction; got {type(correction).__name__}")
     _validate(actions, p0, obstacles, config, predictor, mode, "implicit", action_bound, correction)
-    if resolve_method(method, predictor).model_fallbacks:
+    resolved = resolve_method(method, predictor)
+    if resolved.model_fallbacks:
         raise ValueError(
-            f"method {resolve_method(method, predictor).name!r} runs its fallbacks inside its "
-            "own iterations; call correct(..., polish=True) instead of polish"
+            f"method {resolved.name!r} runs its fallbacks inside its own iterations; call "
+            "correct(..., polish=True) instead of polish"
         )
     return _correct(
         actions, p0, obstacles, config, predictor, mode, method, None, correction,
